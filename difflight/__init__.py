@@ -1,0 +1,18 @@
+"""difflight: a differentiable real-time lighting model for inverse shading, in JAX."""
+
+from . import scenes as scenes
+from ._camera import Camera as Camera
+from ._camera import look_at as look_at
+from ._fog import LinearFog as LinearFog
+from ._gbuffer import GBuffer as GBuffer
+from ._lights import AbstractLight as AbstractLight
+from ._lights import DirectionalLight as DirectionalLight
+from ._lights import PointLight as PointLight
+from ._lights import SpotLight as SpotLight
+from ._material import Material as Material
+from ._numerics import safe_normalize as safe_normalize
+from ._numerics import safe_pow as safe_pow
+from ._scene import Scene as Scene
+from ._shade import shade as shade
+
+__version__ = "0.1.0"

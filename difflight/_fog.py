@@ -1,0 +1,44 @@
+"""Atmospheric attenuation (depth cueing)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+
+from jaxtyping import Array, Float
+
+from ._checks import as_float, check_finite, check_last_axis, is_concrete
+
+__all__ = ["LinearFog"]
+
+
+class LinearFog(eqx.Module):
+    """Linear fog ``I_final = S I_local + (1 - S) I_fog``, ``S = clip((far - |v|) / (far - near), 0, 1)``.
+
+    Args:
+        color: ``I_fog``, scalar or RGB (3,), linear.
+        near: distance from the eye (``|v|``, same units as positions) where fog starts.
+        far: distance where the fog is complete; must be ``> near``.
+    """
+
+    color: Float[Array, "3"] | Float[Array, ""]
+    near: Float[Array, ""]
+    far: Float[Array, ""]
+
+    def __init__(self, color, near, far):
+        self.color = as_float(color, "LinearFog.color")
+        if self.color.ndim > 1:
+            raise ValueError(f"LinearFog.color: expected a scalar or (3,), got {self.color.shape}")
+        check_last_axis(self.color, "LinearFog.color", (3,), "a scalar or an RGB triple (3,)")
+        check_finite(self.color, "LinearFog.color")
+        self.near = as_float(near, "LinearFog.near")
+        self.far = as_float(far, "LinearFog.far")
+        for name, v in (("near", self.near), ("far", self.far)):
+            if v.ndim != 0:
+                raise ValueError(f"LinearFog.{name}: expected a scalar, got shape {v.shape}")
+            check_finite(v, f"LinearFog.{name}")
+        if is_concrete(self.near) and is_concrete(self.far) and not float(self.far) > float(self.near):
+            raise ValueError(
+                f"LinearFog.far: must be > near, got near={float(self.near)!r}, "
+                f"far={float(self.far)!r}"
+            )
+
