@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import equinox as eqx
-
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import as_float, check_finite, check_last_axis, is_concrete
@@ -12,7 +12,9 @@ __all__ = ["LinearFog"]
 
 
 class LinearFog(eqx.Module):
-    """Linear fog ``I_final = S I_local + (1 - S) I_fog``, ``S = clip((far - |v|) / (far - near), 0, 1)``.
+    """Linear fog ``I_final = S I_local + (1 - S) I_fog``.
+
+    ``S = clip((far - |v|) / (far - near), 0, 1)``, with ``|v|`` the distance from the eye.
 
     Args:
         color: ``I_fog``, scalar or RGB (3,), linear.
@@ -36,9 +38,9 @@ class LinearFog(eqx.Module):
             if v.ndim != 0:
                 raise ValueError(f"LinearFog.{name}: expected a scalar, got shape {v.shape}")
             check_finite(v, f"LinearFog.{name}")
-        if is_concrete(self.near) and is_concrete(self.far) and not float(self.far) > float(self.near):
-            raise ValueError(
-                f"LinearFog.far: must be > near, got near={float(self.near)!r}, "
-                f"far={float(self.far)!r}"
-            )
-
+        # Compared as given (float64), before rounding: near and far 1e-9 apart are valid even
+        # though float32 stores them equal (shade then treats the ramp as a step).
+        if is_concrete(near) and is_concrete(far) and is_concrete(self.near):
+            n64, f64 = np.float64(np.asarray(near)), np.float64(np.asarray(far))
+            if not f64 > n64:
+                raise ValueError(f"LinearFog.far: must be > near, got near={n64!r}, far={f64!r}")

@@ -26,11 +26,11 @@ Scenes are plain dictionaries::
 where a colour ``c`` is a scalar, (3,) or (N, 3), a material field ``m`` broadcasts against (..., 3)
 (scalar, (3,), (H, W, 1), (H, W, 3)) and the shininess ``s`` against (..., 1).
 
-The module also holds a seeded random-scene generator (``random_case``) whose scenes exercise every
-light type, several lights per type, attenuation on and off, fog on and off, both specular models and
-per-pixel material maps, at generic points: every kink and jump of the equation (N.L = 0, the cone
-edges, the attenuation clamp, the fog ramp ends) is kept at least ``margin`` away from every pixel,
-so that float32 rounding and finite-difference steps never cross one.
+The module also holds a seeded random-scene generator (``random_case``) whose scenes exercise
+every light type, several lights per type, attenuation on and off, fog on and off, both specular
+models and per-pixel material maps, at generic points: every kink and jump of the equation
+(N.L = 0, the cone edges, the attenuation clamp, the fog ramp ends) is kept at least ``margin``
+away from every pixel, so that float32 rounding and finite-difference steps never cross one.
 """
 
 from __future__ import annotations
@@ -145,8 +145,9 @@ def cos_alpha(light, position):
 
 
 def spotlight_factor(light, position):
-    """1 inside the inner cone, 0 outside the outer cone, ((cos a - cos Phi)/(cos Theta - cos Phi))^P
-    between; 1 for point and directional lights. Theta == Phi: lit iff cos a >= cos Phi."""
+    """1 inside the inner cone, 0 outside the outer cone and
+    ((cos a - cos Phi) / (cos Theta - cos Phi))^P between; 1 for point and directional lights.
+    Theta == Phi: lit iff cos a >= cos Phi."""
     if light["type"] != "spot":
         return 1.0
     ca = cos_alpha(light, position)
@@ -193,7 +194,8 @@ def fog_factor(fog, position, eye):
 
 def shade_reference(scene, gbuffer, eye=(0.0, 0.0, 0.0)):
     """I_final = S I_local + (1 - S) I_fog, with
-    I_local = Ke + Ga Ka + sum_i [Att_i Ia_i Ka + Att_i Spot_i (Id_i Kd max(N.L, 0) + Is_i Ks spec_i)]
+    I_local = Ke + Ga Ka
+              + sum_i [Att_i Ia_i Ka + Att_i Spot_i (Id_i Kd max(N.L, 0) + Is_i Ks spec_i)]
     and masked pixels set to 0 (or to the fog colour). Returns float64 (..., 3)."""
     eye = _f64(eye)
     with np.errstate(all="ignore"):  # masked pixels may hold NaN / Inf
@@ -483,8 +485,9 @@ def random_case(
     Every light module of ``point``/``directional``/``spot`` (tuples of module sizes) lights some
     unmasked pixel; some pixel-light pairs are back-facing; every spot light has pixels inside its
     inner cone, between the cones (and front-facing) and outside its outer cone; every attenuated
-    light has unclamped pixels and some attenuated light clamps somewhere; fog has pixels before ``near``, on the ramp and beyond ``far``. No
-    unmasked pixel is within ``margin`` of a kink (see ``kink_distance``).
+    light has unclamped pixels and some attenuated light clamps somewhere; fog has pixels before
+    ``near``, on the ramp and beyond ``far``. No unmasked pixel is within ``margin`` of a kink
+    (see ``kink_distance``).
     """
     rng = seed_or_rng if isinstance(seed_or_rng, np.random.Generator) else np.random.default_rng(
         seed_or_rng
