@@ -1,10 +1,29 @@
 """``shade``: the lecture's whole lighting equation over a G-buffer, as one compiled program.
 
     I_final = S I_local + (1 - S) I_fog
-    I_local = K_e + I_ga K_a + sum_i Att_i [ I_a,i K_a + Spot_i (I_d,i K_d max(N.L, 0) + I_s,i K_s spec_i) ]
+    I_local = K_e + I_ga K_a
+              + sum_i Att_i [ I_a,i K_a + Spot_i (I_d,i K_d max(N.L, 0) + I_s,i K_s spec_i) ]
 
 Only the effects the scene's *structure* asks for are traced: no spot light, no cone; no
 attenuation, no distance; ``specular=None``, no view vector and no power; ``fog=None``, no fog.
+
+How it is laid out for speed (every choice measured by benchmarks/shading.py, XLA on CPU):
+
+* The per-pixel maths is written on component planes (``_fast``): each vector is three
+  ``(*b)``-shaped planes, never an array with a size-3 axis to reduce over.
+* The forward pass evaluates every per-pixel quantity on the colour domain ``(3, *b)``: the
+  G-buffer components are broadcast to three channels *before* any arithmetic. A per-pixel
+  scalar (``N.L``, ``Att``, ``spec``) is then computed three times per pixel, but the whole
+  light loop becomes one vectorised, fused pass. Computing it once on ``(*b)`` and
+  broadcasting it to the three channels is slower: XLA CPU will not fuse an expensive op
+  (``rsqrt``, ``exp``, ``divide``) into a consumer that reads each element three times, and
+  writes it to memory instead; shared by three separate channel planes, it is outlined by the
+  fusion emitter into a called function, which LLVM no longer vectorises.
+* Derivatives (``jvp``, ``grad``, ``linearize``) come from the same equation evaluated once per
+  pixel on ``(1, *b)`` (a custom JVP): there the ``(3, *b)`` layout would triple every
+  residual and cotangent, and the backward pass measured 2.5 times slower.
+* Lights of one module go through a ``lax.scan`` (the program does not grow with the light
+  count), ``_LIGHTS_PER_PASS`` lights per iteration, with the per-light term checkpointed.
 """
 
 from __future__ import annotations
@@ -17,25 +36,39 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import _terms
+from . import _fast, _terms
 from ._checks import as_float, is_concrete
 from ._gbuffer import GBuffer
 from ._lights import AbstractLight, _column
-from ._numerics import dot, safe_norm, safe_normalize
 from ._scene import Scene
 
 __all__ = ["shade"]
 
-_SPECULAR = {"blinn": _terms.blinn_phong, "phong": _terms.phong}
 _BUFFERS = ("normal", "position", "albedo")
+
+# Lights per iteration of the light loop: the loop body is traced once (the program does not
+# grow with the light count), but XLA compiles this many copies of it back to back and fuses
+# them into one pass over the pixels. One light per iteration re-reads every per-pixel input
+# and the running sum once per light. Compile time grows with this number, not with N.
+_LIGHTS_PER_PASS = 4
 
 
 def _planar(x: Array, batch_ndim: int) -> Array:
-    """Public ``(..., c)`` (NumPy-broadcastable against ``(*b, 3)``) to planar ``(c, ..., *b)``."""
+    """Public ``(..., c)`` (NumPy-broadcastable against ``(*b, 3)``) to planar ``(c, ..., *b)``,
+    which broadcasts against the colour domain ``(3, *b)``. Scalars stay scalars."""
     if x.ndim == 0:
         return x
     x = jnp.moveaxis(x, -1, 0)
     return x.reshape((x.shape[0],) + (1,) * (batch_ndim - (x.ndim - 1)) + x.shape[1:])
+
+
+def _expand(x: Array, domain: tuple[int, ...]) -> Array:
+    """A per-sample plane (``(*b)`` or ``(1, *b)``) broadcast to ``domain`` (``(3, *b)`` or
+    ``(1, *b)``); anything else (a scalar, an RGB colour, a ``(3, *b)`` map) unchanged, to
+    broadcast where it is used."""
+    if x.shape in (domain[1:], (1,) + domain[1:]):
+        return jnp.broadcast_to(x.reshape(domain[1:]), domain)
+    return x
 
 
 def _check_map(x: Array | None, name: str, batch: tuple[int, ...]) -> None:
@@ -51,85 +84,177 @@ def _check_map(x: Array | None, name: str, batch: tuple[int, ...]) -> None:
             f"sample shape {batch}")
 
 
-def _light_group(
-    light: AbstractLight,
-    normal: Array,
-    position: Array,
-    to_eye: Array | None,
-    ka: Array,
-    kd: Array,
-    ks: Array,
-    shininess: Array,
-    specular: str | None,
-) -> Array:
-    """Sum of one light module's lights, reduced by a ``scan`` over the light axis."""
-    nb = position.ndim - 1
+class _Pixels(eqx.Module):
+    """What the equation reads per sample, on the evaluation domain ``(c, *b)``.
+
+    ``normal`` (unit or 0), ``position``, ``to_eye`` (unit or 0; ``None`` without specular and
+    fog) and ``eye_distance`` are plane-vectors / planes; ``ka, kd, ks, shininess, emissive``
+    broadcast against ``(3, *b)``.
+    """
+
+    normal: _fast.Vec
+    position: _fast.Vec
+    to_eye: _fast.Vec | None
+    eye_distance: Array | None
+    ka: Array
+    kd: Array
+    ks: Array
+    shininess: Array
+    emissive: Array
+
+
+class _Samples(eqx.Module):
+    """The G-buffer and material as planes and planar arrays, before any arithmetic.
+
+    ``normal`` and ``position``: plane-vectors ``(*b)`` (0 at invalid samples); ``ka, kd, ks,
+    shininess, emissive``: planar ``(c, ..., *b)`` or scalars (``kd`` 0 at invalid samples).
+    Built once, outside the light loop; ``_pixels`` finishes the job inside it.
+    """
+
+    normal: _fast.Vec
+    position: _fast.Vec
+    eye: Array
+    ka: Array
+    kd: Array
+    ks: Array
+    shininess: Array
+    emissive: Array
+
+
+def _samples(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> _Samples:
+    nb = len(gbuffer.shape)
+
+    def components(x):
+        # Masked samples never reach the maths: no NaN can leak into values or gradients.
+        return tuple(jnp.where(valid, x[..., i], 0) for i in range(3))
+
+    mat = scene.material
+    if gbuffer.albedo is not None:
+        kd = jnp.where(valid, _planar(gbuffer.albedo, nb), 0)
+    else:
+        kd = _planar(mat.kd, nb)
+    ka, ks, shininess, emissive = (
+        _planar(x, nb) for x in (mat.ka, mat.ks, mat.shininess, mat.emissive))
+    return _Samples(components(gbuffer.normal), components(gbuffer.position), eye,
+                    ka, kd, ks, shininess, emissive)
+
+
+def _pixels(samples: _Samples, channels: int, with_eye: bool) -> _Pixels:
+    """The per-sample inputs of the equation on ``(channels, *b)``.
+
+    Cheap (broadcasts and two normalisations), so it is called inside the light loop's body:
+    XLA fuses it into the body's one pass instead of writing ``(3, *b)`` copies of the G-buffer
+    to memory for every iteration to read back.
+    """
+    domain = (channels,) + samples.normal[0].shape
+    normal, _ = _fast.unit_and_norm(tuple(_expand(c, domain) for c in samples.normal))
+    position = tuple(_expand(c, domain) for c in samples.position)
+    to_eye = eye_distance = None
+    if with_eye:
+        to_eye, eye_distance = _fast.unit_and_norm(
+            tuple(samples.eye[i] - position[i] for i in range(3)))
+    ka, ks, shininess, emissive = (
+        _expand(x, domain) for x in (samples.ka, samples.ks, samples.shininess, samples.emissive))
+    return _Pixels(normal, position, to_eye, eye_distance, ka, samples.kd, ks, shininess,
+                   emissive)
+
+
+def _light_group(light: AbstractLight, samples: _Samples, channels: int, specular: str | None,
+                 with_eye: bool) -> Array:
+    """Sum over one light module's lights, ``(3, *b)``.
+
+    Reduced by a ``scan`` over the light axis, ``_LIGHTS_PER_PASS`` lights per iteration; the
+    body builds its :class:`_Pixels` from ``samples`` itself (see ``_pixels``).
+
+    The per-light term is ``jax.checkpoint``-ed: a backward pass recomputes it light by light
+    instead of saving ``N`` copies of every per-pixel intermediate. The running sum stays
+    outside (it is linear: nothing of it needs saving).
+    """
+    shape = (3,) + samples.normal[0].shape
+    nb = len(shape) - 1
+
+    def contribution(lt, samples):
+        px = _pixels(samples, channels, with_eye)
+        f = _fast.light_terms(lt, px.normal, px.position, px.to_eye, px.shininess, specular)
+        with jax.named_scope("diffuse"):
+            direct = _column(lt.diffuse, nb) * px.kd * f.lambert
+        if f.spec is not None:
+            direct = direct + _column(lt.specular, nb) * px.ks * f.spec
+        if f.spot is not None:
+            direct = f.spot * direct
+        term = _terms.ambient(_column(lt.ambient, nb), px.ka) + direct
+        if f.attenuation is not None:
+            term = f.attenuation * term
+        return jnp.broadcast_to(term, shape)
+
+    contribution = jax.checkpoint(contribution, prevent_cse=False)
 
     def one_light(total, lt):
-        inc = lt.incident(position)
-        n_dot_l = dot(normal, inc.to_light)
-        direct = _column(lt.diffuse, nb) * kd * _terms.lambert(n_dot_l)
-        if specular is not None:
-            spec = _SPECULAR[specular](normal, inc.to_light, to_eye, n_dot_l, shininess)
-            direct = direct + _column(lt.specular, nb) * ks * spec
-        if inc.spot is not None:
-            direct = inc.spot * direct
-        contribution = _terms.ambient(_column(lt.ambient, nb), ka) + direct
-        if inc.attenuation is not None:
-            contribution = inc.attenuation * contribution
-        return total + contribution, None
+        return total + contribution(lt, samples), None
 
-    total0 = jnp.zeros((3,) + position.shape[1:], position.dtype)
-    total, _ = jax.lax.scan(one_light, total0, light)
+    unroll = max(1, min(_LIGHTS_PER_PASS, light.count))
+    zero = jnp.zeros(shape, samples.normal[0].dtype)
+    total, _ = jax.lax.scan(one_light, zero, light, unroll=unroll)
     return total
+
+
+def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels: int) -> Array:
+    """The whole equation, ``(3, *b)`` planar; the per-sample geometry on ``(channels, *b)``.
+
+    ``channels=3`` is the fast forward pass, ``channels=1`` the formulation derivatives are
+    taken of (module docstring). ``valid`` (``(*b)`` bool) marks the samples to shade.
+    """
+    batch = gbuffer.shape
+    nb = len(batch)
+    with_eye = scene.specular is not None or scene.fog is not None
+    samples = _samples(scene, gbuffer, eye, valid)
+    px = _pixels(samples, channels, with_eye)
+    global_ambient = jnp.broadcast_to(scene.global_ambient, (3,))
+    with jax.named_scope("emissive"):
+        local = px.emissive + _terms.ambient(_column(global_ambient, nb), px.ka)
+    for light in scene.lights:
+        local = local + _light_group(light, samples, channels, scene.specular, with_eye)
+    local = jnp.broadcast_to(local, (3,) + batch)
+
+    if scene.fog is None:
+        return jnp.where(valid, local, 0)
+    fog_color = _column(jnp.broadcast_to(scene.fog.color, (3,)), nb)
+    s = _terms.fog_factor(px.eye_distance, scene.fog.near, scene.fog.far)
+    return jnp.where(valid, _terms.apply_fog(s, local, fog_color), fog_color)
+
+
+@eqx.filter_custom_jvp
+def _image(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> Array:
+    """``_evaluate`` with the fast forward pass and the derivatives of the 1-channel one."""
+    return _evaluate(scene, gbuffer, eye, valid, 3)
+
+
+@_image.def_jvp
+def _image_jvp(primals, tangents):
+    return eqx.filter_jvp(
+        lambda *args: _evaluate(*args, 1), primals, tuple(tangents))
 
 
 @eqx.filter_jit
 def _shade(scene: Scene, gbuffer: GBuffer, eye: Array, nonfinite: str) -> Array:
     batch = gbuffer.shape
-    nb = len(batch)
-    normal = _planar(gbuffer.normal, nb)
-    position = _planar(gbuffer.position, nb)
-    albedo = None if gbuffer.albedo is None else _planar(gbuffer.albedo, nb)
-    valid = jnp.ones((1,) + batch, bool) if gbuffer.mask is None else gbuffer.mask[None]
-
-    buffers = [b for b in (normal, position, albedo) if b is not None]
-    finite = [jnp.all(jnp.isfinite(b), axis=0, keepdims=True) for b in buffers]
+    valid = jnp.ones(batch, bool) if gbuffer.mask is None else gbuffer.mask
+    buffers = [b for b in (gbuffer.normal, gbuffer.position, gbuffer.albedo) if b is not None]
+    finite = [jnp.all(jnp.isfinite(b), axis=-1) for b in buffers]
     if nonfinite == "mask":
         for f in finite:
             valid = valid & f
     else:
         bad = jnp.stack([jnp.any(valid & ~f) for f in finite])
         msgs = [f"shade: gbuffer.{n} has NaN or Inf inside the mask; pass nonfinite='mask' to "
-                "treat such pixels as masked" for n in _BUFFERS[: len(buffers)]]
-        normal = eqx.branched_error_if(normal, jnp.any(bad), jnp.argmax(bad), msgs)
-    # Masked samples never reach the maths: no NaN can leak into values or gradients.
-    normal = jnp.where(valid, normal, 0)
-    position = jnp.where(valid, position, 0)
-
-    mat = scene.material
-    ka = _planar(mat.ka, nb)
-    kd = jnp.where(valid, albedo, 0) if albedo is not None else _planar(mat.kd, nb)
-    ks = _planar(mat.ks, nb)
-    shininess = _planar(mat.shininess, nb)
-    eye_col = _column(eye, nb)
-
-    normal = safe_normalize(normal)
-    to_eye = None if scene.specular is None else safe_normalize(eye_col - position)
-    with jax.named_scope("emissive"):
-        local = _planar(mat.emissive, nb) + _terms.ambient(_column(scene.global_ambient, nb), ka)
-    for light in scene.lights:
-        local = local + _light_group(
-            light, normal, position, to_eye, ka, kd, ks, shininess, scene.specular)
-    local = jnp.broadcast_to(local, (3,) + batch)
-
-    if scene.fog is None:
-        image = jnp.where(valid, local, 0)
-    else:
-        fog_color = _column(jnp.broadcast_to(scene.fog.color, (3,)), nb)
-        s = _terms.fog_factor(safe_norm(eye_col - position), scene.fog.near, scene.fog.far)
-        image = jnp.where(valid, _terms.apply_fog(s, local, fog_color), fog_color)
-    return jnp.moveaxis(image, 0, -1)
+                "treat such samples as masked" for n in _BUFFERS[: len(buffers)]]
+        # Checked on the global ambient, which every image depends on (the check cannot be
+        # dead code) and which is small (the conditional it becomes copies three numbers,
+        # not a whole buffer, and fuses nothing away).
+        checked = eqx.branched_error_if(
+            scene.global_ambient, jnp.any(bad), jnp.argmax(bad), msgs)
+        scene = eqx.tree_at(lambda s: s.global_ambient, scene, checked)
+    return jnp.moveaxis(_image(scene, gbuffer, eye, valid), 0, -1)
 
 
 def shade(
@@ -194,7 +319,7 @@ def _nonfinite_counts(gbuffer: GBuffer) -> dict[str, int] | None:
         return None
     mask = None if gbuffer.mask is None else np.asarray(gbuffer.mask)
     counts = {}
-    for name, x in zip(_BUFFERS, leaves):
+    for name, x in zip(_BUFFERS, leaves, strict=True):
         if x is None:
             continue
         bad = ~np.all(np.isfinite(np.asarray(x)), axis=-1)
