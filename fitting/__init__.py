@@ -1,0 +1,31 @@
+"""fitting: recover material and light parameters of a difflight scene from images.
+
+Built only on difflight's public API. The main entry point is :func:`fit`::
+
+    import difflight as dl, fitting
+    result = fitting.fit(scene, fitting.Observation(gbuffer, target),
+                         free=lambda s: (s.material.kd, s.lights[0].position))
+    print(result.report())
+"""
+
+from . import report as report
+from ._params import CONSTRAINT_NAMES as CONSTRAINT_NAMES
+from ._params import AbstractConstraint as AbstractConstraint
+from ._params import AtMost as AtMost
+from ._params import Identity as Identity
+from ._params import Interval as Interval
+from ._params import Positive as Positive
+from ._params import from_bounds as from_bounds
+from ._problem import Observation as Observation
+from ._problem import Problem as Problem
+from ._problem import make_problem as make_problem
+from ._solve import SOLVERS as SOLVERS
+from ._solve import FitError as FitError
+from ._solve import FitResult as FitResult
+from ._solve import History as History
+from ._solve import IdentifiabilityWarning as IdentifiabilityWarning
+from ._solve import analyse as analyse
+from ._solve import default_tolerance as default_tolerance
+from ._solve import fit as fit
+from ._solve import iterate as iterate
+from ._solve import make_solver as make_solver

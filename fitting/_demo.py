@@ -1,0 +1,146 @@
+"""``difflight demo``: render the built-in scene, perturb it, fit it back, write what happened.
+
+The scene is :func:`difflight.scenes.demo_scene` (a point, a directional and a spot light on a
+Blinn-Phong material) over :func:`difflight.scenes.sphere_on_plane`. Eleven of its fields (23
+scalars) are perturbed, every component by 20 to 30 % up or down, and recovered with
+Levenberg-Marquardt in float32 from the rendered target:
+
+    material.ka, material.kd, material.ks, material.shininess,
+    lights[0].position (point), lights[1].direction (directional),
+    lights[2].position, .direction, .inner_angle, .outer_angle, .falloff (spot)
+
+The light intensities stay fixed: with ``kd`` and ``ks`` free they could only be recovered up to
+their products (the fit would say so, see ``fitting.fit``'s identifiability warnings).
+
+Outputs in the folder: ``target.png``, ``initial.png``, ``fitted.png`` (sRGB), ``convergence.png``
+(loss against step and against seconds) and ``report.json``; a table of true, initial and
+recovered values is printed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax.numpy as jnp
+import jax.tree_util as jtu
+import numpy as np
+
+import difflight as dl
+from difflight import io
+
+from . import report as _report
+from ._solve import fit
+
+__all__ = ["run_demo", "demo_problem", "DEMO_FREE", "OUTPUTS"]
+
+OUTPUTS = ("target.png", "initial.png", "fitted.png", "convergence.png", "report.json")
+
+
+def DEMO_FREE(s):  # noqa: N802 - a constant-like selector
+    """The demo's free fields (see the module docstring)."""
+    spot = s.lights[2]
+    return (s.material.ka, s.material.kd, s.material.ks, s.material.shininess,
+            s.lights[0].position, s.lights[1].direction,
+            spot.position, spot.direction, spot.inner_angle, spot.outer_angle, spot.falloff)
+
+
+def _cast(tree, dtype):
+    return jtu.tree_map(
+        lambda x: x.astype(dtype) if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)
+        else x, tree)
+
+
+def _perturb(values, rng, low=0.2, high=0.3):
+    """Every component times ``1 +- U(low, high)``, the sign drawn per component."""
+    out = []
+    for v in values:
+        v = np.asarray(v, np.float64)
+        factor = 1 + rng.choice([-1.0, 1.0], v.shape) * rng.uniform(low, high, v.shape)
+        out.append(v * factor)
+    return out
+
+
+def demo_problem(size: int = 96, seed: int = 0, dtype=jnp.float32):
+    """``(truth, start, gbuffer, free)`` of the demo at image height ``size`` (width 4/3 of it).
+
+    The start perturbs every component of the free fields by 20-30 % (redrawn until the spot
+    cone stays ordered, ``inner < outer < pi/2``).
+    """
+    if not isinstance(size, int) or size < 8:
+        raise ValueError(f"size: expected an integer >= 8, got {size!r}")
+    truth = _cast(dl.scenes.demo_scene(), dtype)
+    gbuffer = _cast(dl.scenes.sphere_on_plane(size, size * 4 // 3), dtype)
+    rng = np.random.default_rng(seed)
+    values = DEMO_FREE(truth)
+    for _ in range(100):
+        new = _perturb(values, rng)
+        inner, outer = new[8], new[9]
+        if np.all((0 < inner) & (inner < outer) & (outer < math.pi / 2)):
+            break
+    else:  # pragma: no cover - a 20-30 % perturbation of (0.35, 0.6) is ordered most draws
+        raise RuntimeError("could not draw an ordered spot cone")
+    start = eqx.tree_at(DEMO_FREE, truth, tuple(jnp.asarray(x, dtype) for x in new))
+    return truth, start, gbuffer, DEMO_FREE
+
+
+def _plot(path: Path, history, *, overwrite: bool) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    loss = np.maximum(history.loss, np.finfo(np.float64).tiny)
+    steps = np.arange(1, loss.size + 1)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4), constrained_layout=True)
+    a.semilogy(steps, loss, "o-", ms=3)
+    a.set_xlabel("solver step")
+    a.set_ylabel("loss  0.5 * sum r^2")
+    a.set_title("Levenberg-Marquardt: loss per step")
+    b.semilogy(history.time, loss, "o-", ms=3, color="C1")
+    b.set_xlabel("wall time [s] (compile excluded)")
+    b.set_ylabel("loss  0.5 * sum r^2")
+    b.set_title("loss against time")
+    for ax in (a, b):
+        ax.grid(True, which="both", alpha=0.3)
+    with io.atomic_write(path, overwrite=overwrite) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def run_demo(output="difflight-demo", size: int = 96, seed: int = 0,
+             overwrite: bool = False) -> int:
+    """Run the demo into the folder ``output``; returns 0 if the fit converged, else 1."""
+    out = Path(output)
+    existing = [out / name for name in OUTPUTS if (out / name).exists()]
+    if existing and not overwrite:
+        raise FileExistsError(
+            f"{existing[0]}: exists; pass --overwrite to replace the demo's outputs in {out}")
+    t_start = time.perf_counter()
+    truth, start, gbuffer, free = demo_problem(size, seed)
+    target = dl.shade(truth, gbuffer)
+    initial_image = dl.shade(start, gbuffer)
+    h, w = gbuffer.shape
+    print(f"difflight demo: {w}x{h} sphere on a plane, point + directional + spot light, "
+          f"Blinn-Phong; fitting {len(DEMO_FREE(truth))} fields from 20-30 % off (float32, "
+          "Levenberg-Marquardt)")
+    result = fit(start, (gbuffer, target), free, solver="lm", progress=True)
+    fitted_image = dl.shade(result.scene, gbuffer)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, image in (("target.png", target), ("initial.png", initial_image),
+                        ("fitted.png", fitted_image)):
+        io.write_png(out / name, np.asarray(image), overwrite=overwrite)
+    _plot(out / "convergence.png", result.history, overwrite=overwrite)
+    data = result.to_json(truth)
+    data["demo"] = {"width": w, "height": h, "seed": seed, "dtype": "float32",
+                    "image_max_abs_error": float(jnp.max(jnp.abs(fitted_image - target))),
+                    "total_seconds": time.perf_counter() - t_start}
+    with io.atomic_write(out / "report.json", overwrite=overwrite) as tmp:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+    print()
+    print(_report.table(result, truth))
+    print(f"\nwrote {', '.join(OUTPUTS)} to {out}/ in {time.perf_counter() - t_start:.1f} s")
+    return 0 if result.success else 1

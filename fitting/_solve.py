@@ -1,0 +1,647 @@
+"""``fit``: choose an optimistix solver, iterate it, and report what the data determine.
+
+The solve drives the solver's public iterative interface (``init``, then ``step`` and
+``terminate`` until done, then ``postprocess``), the same sequence ``optx.least_squares`` runs
+inside one ``while_loop`` (``optimistix/_iterate.py``), but one jitted step per Python
+iteration, so every step's loss and time can be recorded and shown. The compiled step is cached
+by the problem's *structure*, so a second fit of the same kind compiles nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+import warnings as _warnings
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.tree_util as jtu
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+import difflight as dl
+
+from ._params import _Cone, _Direction, _Elementwise, _FogRange, select_free
+from ._problem import Problem, make_problem
+
+__all__ = ["fit", "FitResult", "History", "FitError", "IdentifiabilityWarning", "make_solver",
+           "SOLVERS"]
+
+SOLVERS = ("lm", "gn", "dogleg", "bfgs", "adam")
+
+
+class FitError(RuntimeError):
+    """A solve that did not succeed, raised when ``fit(..., throw=True)``."""
+
+
+class IdentifiabilityWarning(UserWarning):
+    """Some free parameters are not determined by the data (only a combination of them is)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Solvers
+# ---------------------------------------------------------------------------------------------
+
+
+def default_tolerance(dtype) -> float:
+    """1e-8 in float64; 1e-5 in float32, where smaller tolerances are below what the iterates
+    can resolve (eps = 1.2e-7), so the Cauchy test never passes and a solver runs to
+    ``max_steps`` (measured for Gauss-Newton in benchmarks/solvers.py)."""
+    return 1e-8 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+
+
+def make_solver(solver: str | Any, rtol: float, atol: float, *, learning_rate: float = 1e-2):
+    """An optimistix solver from a name (``SOLVERS``) or an optimistix solver object.
+
+    ``"lm"``, ``"gn"`` and ``"dogleg"`` solve their linear systems on the normal equations with
+    a Cholesky factorisation (``lineax.Normal(lineax.Cholesky())``): with few parameters and many
+    residuals ``J^T J`` is tiny, while the default ``lineax.QR`` factors the whole (m + n) x n
+    damped Jacobian every step (about 4x slower per step at 128 x 128, benchmarks/solvers.py).
+    Gauss-Newton and Dogleg have no damping: with a singular ``J^T J`` (parameters the data do
+    not determine) their Cholesky step fails; use LM there.
+    """
+    if isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+        return solver
+    if not isinstance(solver, str):
+        raise TypeError(
+            f"solver: expected one of {SOLVERS} or an optimistix solver, got "
+            f"{type(solver).__name__}")
+    normal = lx.Normal(lx.Cholesky())
+    if solver == "lm":
+        return optx.LevenbergMarquardt(rtol, atol, linear_solver=normal)
+    if solver == "gn":
+        return optx.GaussNewton(rtol, atol, linear_solver=normal)
+    if solver == "dogleg":
+        return optx.Dogleg(rtol, atol, linear_solver=normal)
+    if solver == "bfgs":
+        return optx.BFGS(rtol, atol)
+    if solver == "adam":
+        import optax
+
+        if not learning_rate > 0:
+            raise ValueError(f"learning_rate: must be > 0, got {learning_rate!r}")
+        return optx.OptaxMinimiser(optax.adam(learning_rate), rtol, atol)
+    raise ValueError(f"solver: expected one of {SOLVERS} or an optimistix solver, got {solver!r}")
+
+
+class _HalfSumSquares(eqx.Module):
+    """The minimisers' objective ``0.5 * sum(r^2)`` (as ``optx.least_squares`` builds it)."""
+
+    problem: Problem
+
+    def __call__(self, u, args=None):
+        r = self.problem.residual(u)
+        return 0.5 * jnp.sum(r * r), None
+
+
+# ---------------------------------------------------------------------------------------------
+# The iteration
+# ---------------------------------------------------------------------------------------------
+
+_TAGS: frozenset = frozenset()
+
+
+def _state_loss(fn, y, state):
+    """``0.5 sum r^2`` at the solver's current accepted point, from its state when it has it."""
+    f_info = getattr(state, "f_info", None)
+    if isinstance(f_info, optx.FunctionInfo.ResidualJac | optx.FunctionInfo.Residual):
+        return 0.5 * jnp.sum(f_info.residual**2)
+    if isinstance(f_info, optx.FunctionInfo.Eval | optx.FunctionInfo.EvalGrad
+                  | optx.FunctionInfo.EvalGradHessian | optx.FunctionInfo.EvalGradHessianInv):
+        return f_info.f
+    out, _ = fn(y, None)
+    return 0.5 * jnp.sum(out**2) if out.ndim else out
+
+
+@eqx.filter_jit
+def _init(solver, fn, y, options, f_struct, aux_struct):
+    state = solver.init(fn, y, None, options, f_struct, aux_struct, _TAGS)
+    terminate, result = solver.terminate(fn, y, None, options, state, _TAGS)
+    return state, terminate, result
+
+
+@eqx.filter_jit
+def _step(solver, fn, y, state, options):
+    new_y, new_state, _ = solver.step(fn, y, None, options, state, _TAGS)
+    terminate, result = solver.terminate(fn, new_y, None, options, new_state, _TAGS)
+    finite = jnp.all(jnp.isfinite(new_y))
+    result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
+    return new_y, new_state, terminate, result, _state_loss(fn, new_y, new_state)
+
+
+@eqx.filter_jit
+def _postprocess(solver, fn, y, state, options, result):
+    y, _, _ = solver.postprocess(fn, y, None, None, options, state, _TAGS, result)
+    return y
+
+
+class _CompileClock:
+    """Seconds JAX spends tracing, lowering and compiling while the block runs.
+
+    Listens to ``jax.monitoring``'s compile events and takes the union of their time spans:
+    JAX reports only top-level traces, but an eager constant folded while a program is lowered
+    is compiled inside that span, so durations alone would count it twice.
+    """
+
+    EVENTS = frozenset({
+        "/jax/core/compile/jaxpr_trace_duration",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration",
+        "/jax/core/compile/backend_compile_duration",
+    })
+
+    def __init__(self):
+        self.spans: list[tuple[float, float]] = []
+
+    def _listen(self, event, start, end, **kwargs):
+        if event in self.EVENTS:
+            self.spans.append((start, end))
+
+    @property
+    def total(self) -> float:
+        total, reach = 0.0, -np.inf
+        for start, end in sorted(self.spans):
+            if end > reach:
+                total += end - max(start, reach)
+                reach = end
+        return total
+
+    def __enter__(self):
+        jax.monitoring.register_event_time_span_listener(self._listen)
+        return self
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_time_span_listener(self._listen)
+
+
+def _progress_printer(progress) -> Callable | None:
+    if progress is False or progress is None:
+        return None
+    if callable(progress):
+        return progress
+    last = [-1.0]
+
+    def show(step, loss, seconds, done):
+        if done or step <= 1 or seconds - last[0] >= 0.25:
+            last[0] = seconds
+            print(f"  step {step:4d}   loss {loss:.6e}   {seconds:8.3f} s", file=sys.stderr,
+                  flush=True)
+
+    return show
+
+
+@dataclasses.dataclass(frozen=True)
+class History:
+    """Per step: ``loss`` (``0.5 sum r^2`` at the accepted point after the step; index 0 is
+    the start) and ``time`` (seconds since the start of the solve, compile time excluded)."""
+
+    loss: np.ndarray
+    time: np.ndarray
+
+    @property
+    def step_time(self) -> np.ndarray:
+        """Seconds each step took (compile time excluded)."""
+        return np.diff(self.time, prepend=0.0)
+
+
+def iterate(solver, fn, y0, *, max_steps: int, options: dict | None = None, progress=None,
+            observer: Callable | None = None):
+    """Run ``solver`` on ``fn`` from ``y0`` step by step.
+
+    ``progress`` is as for :func:`fit`; ``observer(step, y, loss, seconds)`` is called after
+    every step with the (device) iterate, e.g. to record the path (benchmarks/solvers.py).
+
+    Returns ``(y, state, result, steps, history, wall_time, compile_time)``; ``wall_time``
+    excludes the compile time measured by ``jax.monitoring``.
+    """
+    options = {} if options is None else dict(options)
+    show = _progress_printer(progress)
+    f_struct, aux_struct = jax.eval_shape(lambda: fn(y0, None))
+    losses, times = [], []
+    with _CompileClock() as clock:
+        t0 = time.perf_counter()
+        state, terminate, result = _init(solver, fn, y0, options, f_struct, aux_struct)
+        y, steps = y0, 0
+        while (not bool(terminate) and bool(result == optx.RESULTS.successful)
+               and steps < max_steps):
+            y, state, terminate, result, loss = _step(solver, fn, y, state, options)
+            steps += 1
+            now = time.perf_counter() - t0 - clock.total
+            losses.append(float(loss))
+            times.append(now)
+            if show is not None:
+                show(steps, losses[-1], now, bool(terminate))
+            if observer is not None:
+                observer(steps, y, losses[-1], now)
+        if bool(result == optx.RESULTS.successful) and not bool(terminate):
+            result = optx.RESULTS.nonlinear_max_steps_reached
+        y = _postprocess(solver, fn, y, state, options, result)
+        jax.block_until_ready(y)
+        wall = time.perf_counter() - t0 - clock.total
+    history = History(loss=np.asarray(losses), time=np.asarray(times))
+    return y, state, result, steps, history, wall, clock.total
+
+
+# ---------------------------------------------------------------------------------------------
+# What the data determine: standard errors and identifiability
+# ---------------------------------------------------------------------------------------------
+
+
+def _natural_flat(problem, v):
+    return jnp.concatenate([jnp.ravel(x) for x in problem.natural(v)])
+
+
+@eqx.filter_jit
+def _linearisation(problem: Problem, u):
+    return problem.raw_residual(u), problem.jacobian(u)
+
+
+@eqx.filter_jit
+def _jacobian_from_state(state):
+    """``(r, J)`` at the accepted point of a Gauss-Newton-family state (no new Jacobian)."""
+    return state.f_info.residual, state.f_info.jac.as_matrix()
+
+
+@eqx.filter_jit
+def _finish(problem: Problem, u):
+    """The fitted scene, the free leaves, ``G = dx/du`` and ``x`` (natural, flat)."""
+    g = jax.jacfwd(_natural_flat, argnums=1)(problem, u)
+    return problem.scene(u), problem.natural(u), g, _natural_flat(problem, u)
+
+
+@eqx.filter_jit
+def _start(problem: Problem):
+    return problem.u0()
+
+
+def _residual_and_jacobian(problem: Problem, u, state=None):
+    """``(r, J)`` at ``u``, read from the solver state when it holds them (saves compiling a
+    second Jacobian program), else computed."""
+    f_info = getattr(state, "f_info", None)
+    if isinstance(f_info, optx.FunctionInfo.ResidualJac):
+        return _jacobian_from_state(state)
+    return _linearisation(problem, u)
+
+
+def _labels(problem: Problem) -> tuple[list[str], list[str], list[int | None]]:
+    """Per unconstrained coordinate: its leaf name, element label, and natural flat index
+    (``None`` for coordinates of coupled maps, which have no one natural entry)."""
+    offsets, start = {}, 0
+    for k, leaf in enumerate(problem.leaves):
+        offsets[k] = start
+        start += int(np.prod(leaf.shape, dtype=int))
+    names, elems, nat = [], [], []
+    for block in problem.blocks:
+        if isinstance(block, _Elementwise):
+            leaf = problem.leaves[block.members[0]]
+            for i in range(block.size):
+                names.append(leaf.name)
+                elems.append(_element(leaf.shape, i))
+                nat.append(offsets[block.members[0]] + i)
+        elif isinstance(block, _Direction):
+            leaf = problem.leaves[block.members[0]]
+            for i in range(block.size):
+                names.append(leaf.name)
+                elems.append(f"[{i // 2}]" if block.count > 1 else "")
+                nat.append(None)
+        elif isinstance(block, _Cone | _FogRange):
+            for k in block.members:
+                leaf = problem.leaves[k]
+                n = int(np.prod(leaf.shape, dtype=int))
+                for i in range(n):
+                    names.append(leaf.name)
+                    elems.append(_element(leaf.shape, i))
+                    nat.append(None)
+        else:  # pragma: no cover
+            raise TypeError(type(block))
+    return names, elems, nat
+
+
+def _element(shape: tuple[int, ...], flat: int) -> str:
+    if not shape:
+        return ""
+    return "[" + ",".join(str(int(i)) for i in np.unravel_index(flat, shape)) + "]"
+
+
+def _components(weights: np.ndarray, threshold: float) -> list[list[int]]:
+    """Connected components of the graph ``i ~ j  iff |weights[i, j]| > threshold``."""
+    n = weights.shape[0]
+    seen, out = set(), []
+    for i in range(n):
+        if i in seen or abs(weights[i, i]) <= threshold:
+            continue
+        comp, todo = [], [i]
+        seen.add(i)
+        while todo:
+            a = todo.pop()
+            comp.append(a)
+            for b in np.nonzero(np.abs(weights[a]) > threshold)[0]:
+                if int(b) not in seen:
+                    seen.add(int(b))
+                    todo.append(int(b))
+        out.append(sorted(comp))
+    return out
+
+
+def _join(names: list[str]) -> str:
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+
+
+def analyse(problem: Problem, u, *, rtol: float | None = None, state=None, finish=None):
+    """Standard errors in natural parameters and identifiability at ``u``.
+
+    With ``J = dr/du`` (m x n), column norms ``D`` and the SVD ``J D^-1 = U S V^T``:
+
+    - ``sigma^2 = sum r^2 / (m - n)`` (m counts only residuals inside the masks);
+    - ``Cov(u) = sigma^2 (J^T J)^-1 = sigma^2 D^-1 V S^-2 V^T D^-1`` and, by the delta method,
+      ``Cov(x) = G Cov(u) G^T`` with ``G = dx/du``: the Gauss-Newton covariance in the natural
+      parameters (for a bijective map it equals ``sigma^2 (J_x^T J_x)^-1``);
+    - singular values ``S_k < rtol * S_max`` (default ``rtol = sqrt(eps)``) are null directions:
+      the data do not determine the parameters with weight in them. Those parameters get an
+      infinite standard error, and one warning per group names them, e.g. ``material.kd and
+      lights[0].diffuse are not jointly identifiable ...: only their product is constrained``.
+      Column scaling makes the test blind to units: it is the analysis of ``J_x`` for
+      elementwise constraints, whatever their scale.
+
+    ``state``: the final solver state, whose residual and Jacobian are reused when it has them;
+    ``finish``: the output of ``_finish(problem, u)`` when already computed.
+    Returns ``(stderr_flat (natural), warnings, condition_number, sigma, rss)``.
+    """
+    r, jac = (np.asarray(a, np.float64) for a in _residual_and_jacobian(problem, u, state))
+    _, _, g, x = _finish(problem, u) if finish is None else finish
+    g, x = np.asarray(g, np.float64), np.asarray(x, np.float64)
+    dtype = jnp.result_type(u)
+    eps = float(jnp.finfo(dtype).eps)
+    rtol = float(np.sqrt(eps)) if rtol is None else float(rtol)
+    m, n = problem.residual_count, problem.size
+    rss = float(np.sum(r * r))
+    msgs: list[str] = []
+    names, elems, nat = _labels(problem)
+    d = np.linalg.norm(jac, axis=0)
+    dead = d <= 0
+    for i in np.nonzero(dead)[0]:
+        msgs.append(f"{names[i]}{elems[i]} has no effect on the residual (zero Jacobian column): "
+                    "the data say nothing about it")
+    d_safe = np.where(dead, 1.0, d)
+    _, s, vt = np.linalg.svd(jac / d_safe, full_matrices=False)
+    v = vt.T
+    smax = s[0] if s.size and s[0] > 0 else 1.0
+    null = s < rtol * smax
+    cond = float(smax / s[-1]) if s.size and s[-1] > 0 else float("inf")
+    # Coordinates with weight in the null space (basis-independent: the projector's diagonal).
+    proj = v[:, null] @ v[:, null].T
+    involved = (np.diag(proj) > 0.01) | dead
+    live = proj.copy()  # parameters without any effect were reported above
+    live[dead, :] = 0
+    live[:, dead] = 0
+    msgs += _null_messages(live, names, elems, nat, g, x, d_safe, s, null, smax)
+    if m <= n:
+        sigma2 = float("nan")
+        msgs.append(f"only {m} residuals for {n} parameters: no standard errors")
+    else:
+        sigma2 = rss / (m - n)
+    b = g @ (v / d_safe[:, None])  # natural x singular directions
+    keep = ~null
+    var = sigma2 * np.sum((b[:, keep] / s[keep]) ** 2, axis=1)
+    depends = (np.abs(g[:, involved]).sum(axis=1) > 0) if involved.any() else np.zeros(len(x), bool)
+    var = np.where(depends, np.inf, var)
+    for msg in msgs:
+        _warnings.warn(msg, IdentifiabilityWarning, stacklevel=3)
+    return np.sqrt(var), tuple(msgs), cond, float(np.sqrt(sigma2)), rss
+
+
+def _null_messages(proj, names, elems, nat, g, x, d, s, null, smax):
+    """One message per group of leaves tied together by the null space."""
+    if not null.any():
+        return []
+    cond = float(smax / max(float(s[null].min()), np.finfo(np.float64).tiny))
+    groups: dict[tuple[str, ...], list] = {}
+    for comp in _components(proj, 1e-3):
+        leaves = tuple(dict.fromkeys(names[i] for i in comp))
+        kind = _relation(comp, proj, nat, g, x, d)
+        groups.setdefault(leaves, []).append((kind, "".join(elems[i] for i in comp[:1])))
+    out = []
+    for leaves, items in groups.items():
+        kinds = {k for k, _ in items}
+        if len(leaves) == 1:
+            head = f"{leaves[0]} is not identifiable (condition number {cond:.1e})"
+        else:
+            head = (f"{_join(list(leaves))} are not jointly identifiable (condition number "
+                    f"{cond:.1e})")
+        if kinds == {"product"}:
+            tail = "only their product is constrained"
+        elif kinds == {"sum"}:
+            tail = "only their sum is constrained"
+        else:
+            tail = "only a combination of them is constrained by the data"
+        count = f"; {len(items)} null directions" if len(items) > 1 else ""
+        out.append(f"{head}{count}: {tail}")
+    return out
+
+
+def _relation(comp, proj, nat, g, x, d) -> str:
+    """``"product"``, ``"sum"`` or ``"other"`` for a 1-D null direction over two entries."""
+    if len(comp) != 2 or any(nat[i] is None for i in comp):
+        return "other"
+    sub = proj[np.ix_(comp, comp)]
+    w, vec = np.linalg.eigh(sub)
+    direction = np.zeros(proj.shape[0])
+    direction[comp] = vec[:, -1] / d[comp]
+    dx = g @ direction
+    a, b = (dx[nat[i]] for i in comp)
+    xa, xb = (x[nat[i]] for i in comp)
+    if abs(xa) > 0 and abs(xb) > 0:
+        ra, rb = a / xa, b / xb
+        if abs(ra + rb) <= 0.05 * max(abs(ra), abs(rb)):
+            return "product"
+    if abs(a + b) <= 0.05 * max(abs(a), abs(b)):
+        return "sum"
+    return "other"
+
+
+# ---------------------------------------------------------------------------------------------
+# fit
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """What :func:`fit` returns.
+
+    Attributes:
+        scene: the fitted :class:`difflight.Scene`.
+        parameters, initial, stderr: the fitted values, the starting values and the standard
+            errors of the free leaves, each with the structure of ``free(scene)``. Standard
+            errors are ``inf`` for parameters the data do not determine (see ``warnings``).
+        names: the free leaves' paths (``"lights[0].position"``), in the order of ``free``.
+        constraints: each free leaf's constraint, in words.
+        result: the ``optimistix.RESULTS`` code; ``success`` says whether it is ``successful``.
+        steps: solver steps taken (optimistix counts rejected trust-region steps too).
+        loss: final ``0.5 * sum r^2``; ``rmse``: ``sqrt(sum r^2 / m)``; ``sigma``: the noise
+            estimate ``sqrt(sum r^2 / (m - n))``; ``n_residuals`` (m, inside the masks) and
+            ``n_parameters`` (n, unconstrained scalars).
+        wall_time: seconds of the solve, compile time excluded; ``compile_time``: seconds spent
+            tracing and compiling during this call (0 when a same-structure fit ran before).
+        history: loss and time per step (:class:`History`).
+        warnings: identifiability messages (also issued as :class:`IdentifiabilityWarning`).
+        condition_number: of the column-scaled Jacobian at the solution.
+        solver: the solver's name.
+    """
+
+    scene: dl.Scene
+    parameters: Any
+    initial: Any
+    stderr: Any
+    names: tuple[str, ...]
+    constraints: tuple[str, ...]
+    result: Any
+    steps: int
+    loss: float
+    rmse: float
+    sigma: float
+    n_residuals: int
+    n_parameters: int
+    wall_time: float
+    compile_time: float
+    history: History
+    warnings: tuple[str, ...]
+    condition_number: float
+    solver: str
+    leaf_index: tuple[int, ...] = ()
+
+    @property
+    def success(self) -> bool:
+        return bool(self.result == optx.RESULTS.successful)
+
+    @property
+    def message(self) -> str:
+        return optx.RESULTS[self.result]
+
+    def report(self, truth: dl.Scene | None = None) -> str:
+        """A printed table: see :func:`fitting.report.table`."""
+        from .report import table
+
+        return table(self, truth)
+
+    def to_json(self, truth: dl.Scene | None = None) -> dict:
+        """A JSON-serialisable dict: see :func:`fitting.report.to_json`."""
+        from .report import to_json
+
+        return to_json(self, truth)
+
+
+def _solver_name(solver, obj) -> str:
+    return solver if isinstance(solver, str) else type(obj).__name__
+
+
+def fit(
+    scene: dl.Scene,
+    observations,
+    free: Callable,
+    *,
+    solver: str | Any = "lm",
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int = 256,
+    throw: bool = False,
+    constraints=None,
+    progress: bool | Callable = False,
+    options: dict | None = None,
+    learning_rate: float = 1e-2,
+    identifiability_rtol: float | None = None,
+    jacobian: str = "grouped",
+) -> FitResult:
+    """Fit the free parameters of ``scene`` to one or more observed images.
+
+    Minimises ``0.5 * ||r(u)||^2`` over the unconstrained parameters ``u`` of the free leaves,
+    with ``r`` the masked, weighted residuals of all observations (``fitting._problem``):
+
+        r_o = sqrt(w_o) * m_o * (shade(scene_o, gbuffer_o, eye_o) - target_o)
+
+    Args:
+        scene: the initial guess, a :class:`difflight.Scene` holding the lights of every
+            observation (an observation lights its subset ``Observation.lights``).
+        observations: an :class:`Observation`, a ``(gbuffer, target)`` pair, or a sequence.
+        free: the leaves to fit, ``lambda s: (s.material.kd, s.lights[0].position)``.
+        solver: ``"lm"`` (Levenberg-Marquardt, default), ``"gn"`` (Gauss-Newton),
+            ``"dogleg"``, ``"bfgs"``, ``"adam"`` (``optax.adam(learning_rate)``), or any
+            optimistix least-squares solver or minimiser object.
+        rtol, atol: optimistix's Cauchy termination tolerances on the step and the residual;
+            default 1e-8 in float64 and 1e-5 in float32 (:func:`default_tolerance`).
+        max_steps: the most solver steps. ``throw``: raise :class:`FitError` when the solve
+            does not succeed (default: return the result with its ``result`` code).
+        constraints: per-leaf overrides of the default reparameterisations (see
+            :func:`fitting.make_problem`, and the table in ``fitting._params``).
+        progress: print step, loss and time to stderr while solving (or a callable
+            ``(step, loss, seconds, done) -> None``).
+        options: passed to the solver (e.g. ``{"jac": "bwd"}`` for the Gauss-Newton family).
+        learning_rate: Adam's learning rate (in unconstrained units).
+        identifiability_rtol: singular values of the column-scaled Jacobian below this times
+            the largest are null directions (default ``sqrt(eps)``).
+        jacobian: ``"grouped"`` (default) builds the Jacobian once per step in forward mode,
+            one pass per parameter group, and every solver reuses it; ``"dense"`` does it in
+            one ``jax.jacfwd``; ``"autodiff"`` lets optimistix differentiate the renderer
+            (see :func:`fitting.make_problem`).
+
+    Returns:
+        A :class:`FitResult`.
+    """
+    if not isinstance(max_steps, int) or max_steps < 0:
+        raise ValueError(f"max_steps: expected an int >= 0, got {max_steps!r}")
+    problem = make_problem(scene, observations, free, constraints=constraints,
+                           jacobian=jacobian)
+    u0 = _start(problem)
+    tol = default_tolerance(u0.dtype)
+    rtol = tol if rtol is None else float(rtol)
+    atol = tol if atol is None else float(atol)
+    solver_obj = make_solver(solver, rtol, atol, learning_rate=learning_rate)
+    least_squares = isinstance(solver_obj, optx.AbstractLeastSquaresSolver)
+    fn = problem if least_squares else _HalfSumSquares(problem)
+    u, state, result, steps, history, wall, compile_time = iterate(
+        solver_obj, fn, u0, max_steps=max_steps, options=options, progress=progress)
+    name = _solver_name(solver, solver_obj)
+    if throw and not bool(result == optx.RESULTS.successful):
+        raise FitError(f"fit: the {name} solve did not succeed after {steps} steps: "
+                       f"{optx.RESULTS[result]} (pass throw=False to get the result anyway)")
+    finish = _finish(problem, u)
+    fitted_scene, fitted, _, _ = finish
+    stderr_flat, msgs, cond, sigma, rss = analyse(problem, u, rtol=identifiability_rtol,
+                                                  state=state if steps else None,
+                                                  finish=finish)
+    _, template, _, _ = select_free(scene, free)
+    initial = [jnp.asarray(problem.scene_leaves[leaf.index]) for leaf in problem.leaves]
+    sizes = [int(np.prod(leaf.shape, dtype=int)) for leaf in problem.leaves]
+    splits = np.split(stderr_flat, np.cumsum(sizes)[:-1])
+    stderr = [s.reshape(leaf.shape) for s, leaf in zip(splits, problem.leaves, strict=True)]
+    restructure = lambda vals: jtu.tree_map(lambda k: vals[k], template)
+    constraint_words = [""] * len(problem.leaves)
+    for block in problem.blocks:
+        for k in block.members:
+            constraint_words[k] = block.describe()
+    m = problem.residual_count
+    return FitResult(
+        scene=fitted_scene,
+        parameters=restructure(fitted),
+        initial=restructure(initial),
+        stderr=restructure(stderr),
+        names=tuple(leaf.name for leaf in problem.leaves),
+        constraints=tuple(constraint_words),
+        result=result,
+        steps=steps,
+        loss=0.5 * rss,
+        rmse=float(np.sqrt(rss / max(m, 1))),
+        sigma=sigma,
+        n_residuals=m,
+        n_parameters=problem.size,
+        wall_time=wall,
+        compile_time=compile_time,
+        history=history,
+        warnings=msgs,
+        condition_number=cond,
+        solver=name,
+        leaf_index=tuple(leaf.index for leaf in problem.leaves),
+    )
