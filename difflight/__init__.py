@@ -10,8 +10,6 @@ from ._lights import DirectionalLight as DirectionalLight
 from ._lights import PointLight as PointLight
 from ._lights import SpotLight as SpotLight
 from ._material import Material as Material
-from ._numerics import safe_normalize as safe_normalize
-from ._numerics import safe_pow as safe_pow
 from ._scene import Scene as Scene
 from ._shade import shade as shade
 

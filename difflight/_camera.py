@@ -44,7 +44,8 @@ class Camera(eqx.Module):
                 raise ValueError(f"Camera.view_matrix: last row must be (0, 0, 0, 1), got {a[3]}")
             r = a[:3, :3]
             if not np.allclose(r @ r.T, np.eye(3), atol=tol) or np.linalg.det(r) < 0:
-                raise ValueError("Camera.view_matrix: the 3x3 block must be a rotation (rigid view)")
+                raise ValueError(
+                    "Camera.view_matrix: the 3x3 block must be a rotation (rigid view)")
         self.view_matrix = m
 
     @property
@@ -77,7 +78,8 @@ class Camera(eqx.Module):
             return eqx.tree_at(lambda s: s.lights, obj, lights)
         if isinstance(obj, GBuffer):
             return eqx.tree_at(
-                lambda g: (g.normal, g.position), obj, (self.vector(obj.normal), self.point(obj.position)))
+                lambda g: (g.normal, g.position), obj,
+                (self.vector(obj.normal), self.point(obj.position)))
         raise TypeError(
             f"Camera.transform: expected a light, Scene or GBuffer, got {type(obj).__name__}")
 

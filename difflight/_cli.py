@@ -21,7 +21,8 @@ def _add_render(sub) -> None:
         "one spot light) or a G-buffer .npz file, and write an 8-bit sRGB PNG.",
     )
     p.add_argument("--gbuffer", type=Path, default=None,
-                   help="G-buffer: .npz (arrays normal, position (H, W, 3), optional albedo, mask), "
+                   help="G-buffer: .npz (arrays normal, position (H, W, 3), optional albedo, "
+                   "mask), "
                    "a Blender-style multilayer .exr, or a folder (normal.exr, position.exr, "
                    "albedo.png, mask.png); view space, eye at the origin. Default: built-in scene")
     p.add_argument("--scene", type=Path, default=None,

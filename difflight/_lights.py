@@ -136,12 +136,15 @@ class PointLight(AbstractLight):
         self.attenuation = _attenuation(attenuation, "PointLight", n)
 
     def incident(self, position):
-        to_light, distance = normalize_with_norm(_column(self.position, position.ndim - 1) - position)
+        offset = _column(self.position, position.ndim - 1) - position
+        to_light, distance = normalize_with_norm(offset)
         att = None if self.attenuation is None else _terms.attenuation(distance, self.attenuation)
         return Incident(to_light, att, None)
 
     def transformed(self, rotation, translation):
-        return eqx.tree_at(lambda l: l.position, self, _rotate(self.position, rotation) + translation)
+        return eqx.tree_at(
+            lambda x: x.position, self, _rotate(self.position, rotation) + translation
+        )
 
 
 class DirectionalLight(AbstractLight):
@@ -170,7 +173,7 @@ class DirectionalLight(AbstractLight):
         return Incident(jnp.broadcast_to(to_light, position.shape), None, None)
 
     def transformed(self, rotation, translation):
-        return eqx.tree_at(lambda l: l.direction, self, _rotate(self.direction, rotation))
+        return eqx.tree_at(lambda x: x.direction, self, _rotate(self.direction, rotation))
 
 
 class SpotLight(AbstractLight):
@@ -248,7 +251,7 @@ class SpotLight(AbstractLight):
 
     def transformed(self, rotation, translation):
         return eqx.tree_at(
-            lambda l: (l.position, l.direction),
+            lambda x: (x.position, x.direction),
             self,
             (_rotate(self.position, rotation) + translation, _rotate(self.direction, rotation)),
         )

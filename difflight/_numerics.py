@@ -58,30 +58,58 @@ def safe_sqrt(x: Array) -> Array:
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1)), 0)
 
 
-def normalize_with_norm(v: Float[Array, "3 *b"]) -> tuple[Float[Array, "3 *b"], Float[Array, "1 *b"]]:
-    """``(v / |v|, |v|)`` of planar vectors, with one ``rsqrt``.
-
-    A vector whose squared norm is below the dtype's smallest normal number is treated as the
-    zero vector: its unit vector is 0 (not NaN) and both outputs have gradient 0 there.
-    """
+def _unit_and_norm(v: Array) -> tuple[Array, Array, Array, Array]:
+    """``(unit, norm, 1 / norm, ok)``; ``ok`` is False where ``v`` is treated as zero."""
     sq = dot(v, v)
     ok = sq > _tiny(sq)
     inv = jax.lax.rsqrt(jnp.where(ok, sq, 1))
     unit = jnp.where(ok, v * inv, 0)
     norm = jnp.where(ok, sq * inv, 0)
+    return unit, norm, inv, ok
+
+
+@jax.custom_jvp
+def normalize_with_norm(
+    v: Float[Array, "3 *b"],
+) -> tuple[Float[Array, "3 *b"], Float[Array, "1 *b"]]:
+    """``(u, n) = (v / |v|, |v|)`` of planar vectors, with one ``rsqrt``.
+
+    A vector whose squared norm is below the dtype's smallest normal number (``|v| < 1.1e-19``
+    in float32, ``< 1.5e-154`` in float64) is treated as the zero vector: its unit vector is 0
+    (not NaN) and both outputs have gradient 0 there. Elsewhere the derivatives are the honest
+    ones, ``du = (dv - u (u . dv)) / |v|`` and ``dn = u . dv``, written out (custom JVP) so that
+    no intermediate overflows: differentiating ``v * rsqrt(v . v)`` directly needs
+    ``|v|^-3``, which is Inf in float32 below ``|v| ~ 1.4e-13`` and turned the gradient of a
+    light 1e-13 away from the surface into NaN. Correct for ``|v|`` up to ``sqrt(max)``
+    (1.8e19 in float32): beyond that ``v . v`` overflows and the vector reads as zero.
+    """
+    unit, norm, _, _ = _unit_and_norm(v)
     return unit, norm
 
 
+@normalize_with_norm.defjvp
+def _normalize_with_norm_jvp(primals, tangents):
+    (v,), (dv,) = primals, tangents
+    unit, norm, inv, ok = _unit_and_norm(v)
+    radial = dot(unit, dv)  # 0 where ok is False, since unit is 0 there
+    dunit = jnp.where(ok, (dv - unit * radial) * inv, 0)
+    return (unit, norm), (dunit, radial)
+
+
 def safe_normalize(v: Float[Array, "3 *b"]) -> Float[Array, "3 *b"]:
-    """``v / |v|`` of planar vectors; the zero vector maps to the zero vector, gradient 0."""
-    sq = dot(v, v)
-    ok = sq > _tiny(sq)
-    return jnp.where(ok, v * jax.lax.rsqrt(jnp.where(ok, sq, 1)), 0)
+    """``v / |v|`` of planar vectors; the zero vector maps to the zero vector, gradient 0.
+
+    See :func:`normalize_with_norm` for the threshold and the derivative.
+    """
+    return normalize_with_norm(v)[0]
 
 
 def safe_norm(v: Float[Array, "3 *b"]) -> Float[Array, "1 *b"]:
-    """``|v|`` of planar vectors, 0 with gradient 0 at the zero vector."""
-    return safe_sqrt(dot(v, v))
+    """``|v|`` of planar vectors, 0 with gradient 0 at the zero vector (``d|v| = u . dv``).
+
+    Same zero threshold as :func:`normalize_with_norm`.
+    """
+    return normalize_with_norm(v)[1]
 
 
 def reflect(to_light: Float[Array, "3 *b"], normal: Float[Array, "3 *b"], n_dot_l: Array) -> Array:

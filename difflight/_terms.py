@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._numerics import clamp01, dot, positive_part, reflect, safe_normalize, safe_pow
@@ -25,6 +26,11 @@ __all__ = [
     "fog_factor",
     "apply_fog",
 ]
+
+
+def _min_width(width: Array) -> float:
+    """Ramps narrower than this are steps: ``1 / width^2`` must not overflow (sqrt of tiny)."""
+    return float(np.sqrt(np.finfo(jnp.result_type(width)).tiny))
 
 
 def ambient(intensity: Array, ka: Array) -> Array:
@@ -51,11 +57,13 @@ def phong(
 ) -> Float[Array, "1 *b"]:
     """Phong specular factor ``max(R.V, 0)^ns`` with ``R = 2 (N.L) N - L``; 0 where ``N.L <= 0``.
 
-    All vectors are unit (or zero) and point away from the surface.
+    All vectors are unit (or zero) and point away from the surface. ``R.V`` is clamped to
+    ``[0, 1]`` (a cosine that rounds above 1 cannot overflow a huge ``ns``); gradient 0 at both
+    ties. ``0^0 = 1``, and the gradient of ``x^ns`` at ``x == 0`` is 0 (see ``safe_pow``).
     """
     with jax.named_scope("phong"):
         r_dot_v = dot(reflect(to_light, normal, n_dot_l), to_eye)
-        spec = safe_pow(positive_part(r_dot_v), shininess)
+        spec = safe_pow(clamp01(r_dot_v), shininess)
         return jnp.where(n_dot_l > 0, spec, 0)
 
 
@@ -68,11 +76,12 @@ def blinn_phong(
 ) -> Float[Array, "1 *b"]:
     """Blinn-Phong specular factor ``max(N.H, 0)^ns`` with ``H = (L + V) / |L + V|``.
 
-    0 where ``N.L <= 0``. Where ``L == -V`` the half vector is the zero vector, so ``N.H = 0``.
+    0 where ``N.L <= 0``. Where ``L == -V`` the half vector is the zero vector, so ``N.H = 0``
+    (and its gradient through ``H`` is 0). ``N.H`` is clamped to ``[0, 1]`` as in :func:`phong`.
     """
     with jax.named_scope("blinn_phong"):
         half_vector = safe_normalize(to_light + to_eye)
-        spec = safe_pow(positive_part(dot(normal, half_vector)), shininess)
+        spec = safe_pow(clamp01(dot(normal, half_vector)), shininess)
         return jnp.where(n_dot_l > 0, spec, 0)
 
 
@@ -81,13 +90,19 @@ def attenuation(distance: Float[Array, "1 *b"], coefficients: Float[Array, "3"])
 
     ``coefficients = (c1, c2, c3) >= 0``. Where the denominator is ``<= 1`` (including the
     all-zero coefficients and ``d == 0`` with ``c1 == 0``, where the naive formula divides by
-    zero) the value is exactly 1 and its gradient 0 (the clamped side of the kink).
+    zero) the value is exactly 1 and its gradient 0 (the clamped side of the kink). Where the
+    denominator overflows (``c3 d^2 > 3.4e38`` in float32) the value is 0 with gradient 0 (the
+    honest ones underflow anyway): the denominator is then recomputed at ``d = 0`` so that the
+    backward pass never multiplies a zero cotangent by an infinite ``c2 + c3 d``.
     """
     with jax.named_scope("attenuation"):
         c1, c2, c3 = coefficients[0], coefficients[1], coefficients[2]
+        finite = jnp.isfinite(c1 + distance * (c2 + c3 * distance))
+        distance = jnp.where(finite, distance, 0)
         q = c1 + distance * (c2 + c3 * distance)
         unclamped = q > 1
-        return jnp.where(unclamped, 1 / jnp.where(unclamped, q, 1), 1)
+        att = jnp.where(unclamped, 1 / jnp.where(unclamped, q, 1), 1)
+        return jnp.where(finite, att, 0)
 
 
 def spotlight_effect(
@@ -103,20 +118,23 @@ def spotlight_effect(
     is 1 inside the inner cone (``cos a >= cos Theta``, gradient 0), 0 on and outside the outer
     cone (``cos a <= cos Phi``, gradient 0), and the lecture's power law between. When
     ``Theta == Phi`` the cone is a hard step: 1 where ``cos a >= cos Phi`` and 0 elsewhere, with
-    zero gradient, instead of the naive ``0 / 0``.
+    zero gradient, instead of the naive ``0 / 0``. On the outer edge the value is 0 whatever
+    the falloff (the edge rule wins over ``0^0 = 1``); with ``P == 0`` the band is all 1.
+    The ratio is only formed strictly inside the band ``0 < cos a - cos Phi < cos Theta -
+    cos Phi`` (double ``where``), so a clamped sample never meets the division or its derivative;
+    as for fog, ``cos Theta - cos Phi`` below ``sqrt(tiny)`` counts as zero width.
     """
     with jax.named_scope("spotlight_effect"):
         cos_inner = jnp.cos(inner_angle)
         cos_outer = jnp.cos(outer_angle)
         width = cos_inner - cos_outer
-        has_width = width > 0
-        t = jnp.where(
-            has_width,
-            (cos_alpha - cos_outer) / jnp.where(has_width, width, 1),
-            jnp.where(cos_alpha >= cos_outer, 1, 0).astype(cos_alpha.dtype),
-        )
-        band = safe_pow(clamp01(t), falloff)
-        return jnp.where(t >= 1, 1, jnp.where(t > 0, band, 0))
+        above = cos_alpha - cos_outer
+        wide = width > _min_width(width)
+        band = wide & (above > 0) & (above < width)
+        t = above / jnp.where(band, width, 1)
+        power = safe_pow(jnp.where(band, t, 1), falloff)
+        lit = jnp.where(wide, above >= width, above >= 0)
+        return jnp.where(band, power, lit.astype(power.dtype))
 
 
 def fog_factor(eye_distance: Float[Array, "1 *b"], near: Array, far: Array) -> Float[Array, "1 *b"]:
@@ -124,17 +142,20 @@ def fog_factor(eye_distance: Float[Array, "1 *b"], near: Array, far: Array) -> F
 
     ``S = 1`` (no fog) at and before ``near`` and ``S = 0`` (all fog) at and beyond ``far``,
     gradient 0 at both ties. If ``far == near`` (also after rounding to float32) S is a step:
-    1 where ``|v| < far``, else 0.
+    1 where ``|v| < far``, else 0. The ratio is only formed strictly inside the ramp (double
+    ``where``), so a clamped sample never meets ``1 / (far - near)^2`` in the backward pass
+    (which overflowed, times a zero cotangent, to NaN for narrow ramps in float32); a ramp
+    narrower than ``sqrt(tiny)`` (1.1e-19 in float32, 1.5e-154 in float64) counts as a step,
+    so that the derivative ``-S / (far - near)`` of a sample on the ramp stays finite too.
     """
     with jax.named_scope("fog"):
         width = far - near
-        has_width = width > 0
-        s = jnp.where(
-            has_width,
-            (far - eye_distance) / jnp.where(has_width, width, 1),
-            jnp.where(eye_distance < far, 1, 0).astype(eye_distance.dtype),
-        )
-        return clamp01(s)
+        ahead = far - eye_distance
+        wide = width > _min_width(width)
+        ramp = wide & (ahead > 0) & (ahead < width)
+        s = ahead / jnp.where(ramp, width, 1)
+        clear = jnp.where(wide, ahead >= width, ahead > 0)
+        return jnp.where(ramp, s, clear.astype(s.dtype))
 
 
 def apply_fog(s: Array, local: Array, fog_color: Array) -> Array:

@@ -14,7 +14,8 @@ __all__ = ["camera_rays", "sphere_on_plane", "demo_scene"]
 
 
 def camera_rays(height: int, width: int, fov_y: float = np.deg2rad(40.0)) -> np.ndarray:
-    """Unit view-space ray directions (H, W, 3) of a pinhole camera at the origin looking down -z."""
+    """Unit view-space ray directions (H, W, 3) of a pinhole camera at the origin,
+    looking down -z."""
     if height < 1 or width < 1:
         raise ValueError(f"camera_rays: height and width must be >= 1, got {height}x{width}")
     t = np.tan(fov_y / 2)

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import json
 import os
+import tomllib
 
 import equinox as eqx
 import jax
 import numpy as np
 import pytest
-import tomllib
 from conftest import enable_x64
 
 import difflight as dl
