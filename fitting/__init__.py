@@ -9,6 +9,10 @@ Built only on difflight's public API. The main entry point is :func:`fit`::
 """
 
 from . import report as report
+from ._batch import BATCH_AXIS as BATCH_AXIS
+from ._batch import BatchResult as BatchResult
+from ._batch import batch_mesh as batch_mesh
+from ._batch import fit_batch as fit_batch
 from ._params import CONSTRAINT_NAMES as CONSTRAINT_NAMES
 from ._params import AbstractConstraint as AbstractConstraint
 from ._params import AtMost as AtMost
@@ -19,6 +23,11 @@ from ._params import from_bounds as from_bounds
 from ._problem import Observation as Observation
 from ._problem import Problem as Problem
 from ._problem import make_problem as make_problem
+from ._schedule import DOWNSAMPLE_METHODS as DOWNSAMPLE_METHODS
+from ._schedule import PyramidResult as PyramidResult
+from ._schedule import downsample as downsample
+from ._schedule import fit_pyramid as fit_pyramid
+from ._schedule import subsample as subsample
 from ._solve import SOLVERS as SOLVERS
 from ._solve import FitError as FitError
 from ._solve import FitResult as FitResult
