@@ -13,6 +13,13 @@ from ._batch import BATCH_AXIS as BATCH_AXIS
 from ._batch import BatchResult as BatchResult
 from ._batch import batch_mesh as batch_mesh
 from ._batch import fit_batch as fit_batch
+from ._maps import MapConditioning as MapConditioning
+from ._maps import MapsResult as MapsResult
+from ._maps import fit_maps as fit_maps
+from ._maps import map_conditioning as map_conditioning
+from ._maps import render_images as render_images
+from ._maps_problem import MapsTestProblem as MapsTestProblem
+from ._maps_problem import maps_test_problem as maps_test_problem
 from ._params import CONSTRAINT_NAMES as CONSTRAINT_NAMES
 from ._params import AbstractConstraint as AbstractConstraint
 from ._params import AtMost as AtMost
