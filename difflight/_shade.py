@@ -23,7 +23,10 @@ How it is laid out for speed (every choice measured by benchmarks/shading.py, XL
   pixel on ``(1, *b)`` (a custom JVP): there the ``(3, *b)`` layout would triple every
   residual and cotangent, and the backward pass measured 2.5 times slower.
 * Lights of one module go through a ``lax.scan`` (the program does not grow with the light
-  count), ``_LIGHTS_PER_PASS`` lights per iteration, with the per-light term checkpointed.
+  count), ``_LIGHTS_PER_PASS`` lights per iteration, with the per-light term checkpointed. The
+  per-sample inputs enter each iteration through an ``optimization_barrier``: otherwise XLA
+  hoists the loop-invariant normalisations out of the loop and writes them to memory as
+  ``(3, *b)`` arrays, which made 16 lights cost 9 times 4 (benchmarks/shading.py).
 """
 
 from __future__ import annotations
@@ -163,8 +166,10 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
                  with_eye: bool) -> Array:
     """Sum over one light module's lights, ``(3, *b)``.
 
-    Reduced by a ``scan`` over the light axis, ``_LIGHTS_PER_PASS`` lights per iteration; the
-    body builds its :class:`_Pixels` from ``samples`` itself (see ``_pixels``).
+    Reduced by a ``scan`` over passes of ``k = min(_LIGHTS_PER_PASS, N)`` lights (unrolled
+    inside a pass), then one more unrolled pass over the ``N mod k`` remaining lights. Each pass
+    builds its :class:`_Pixels` from ``samples`` itself (see ``_pixels``); ``samples`` rides in
+    the carry behind an ``optimization_barrier`` so XLA cannot hoist that work out of the loop.
 
     The per-light term is ``jax.checkpoint``-ed: a backward pass recomputes it light by light
     instead of saving ``N`` copies of every per-pixel intermediate. The running sum stays
@@ -189,13 +194,27 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
 
     contribution = jax.checkpoint(contribution, prevent_cse=False)
 
-    def one_light(total, lt):
-        return total + contribution(lt, samples), None
+    def one_light(carry, lt):
+        total, smp = carry
+        return (total + contribution(lt, smp), smp), None
 
-    unroll = max(1, min(_LIGHTS_PER_PASS, light.count))
+    def one_pass(carry, lts):
+        total, smp = carry
+        smp, lts = jax.lax.optimization_barrier((smp, lts))
+        (total, smp), _ = jax.lax.scan(one_light, (total, smp), lts, unroll=True)
+        return (total, smp), None
+
+    k = max(1, min(_LIGHTS_PER_PASS, light.count))
     zero = jnp.zeros(shape, samples.normal[0].dtype)
-    total, _ = jax.lax.scan(one_light, zero, light, unroll=unroll)
-    return total
+    full = (light.count // k) * k
+    carry = (zero, samples)
+    if full:
+        head = jax.tree.map(lambda a: a[:full].reshape((full // k, k) + a.shape[1:]), light)
+        carry, _ = jax.lax.scan(one_pass, carry, head)
+    if full < light.count:
+        tail = jax.tree.map(lambda a: a[full:], light)
+        carry, _ = jax.lax.scan(one_light, carry, tail, unroll=True)
+    return carry[0]
 
 
 def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels: int) -> Array:

@@ -113,6 +113,9 @@ RANDOM_CASES = {
     "diffuse-only-fog": dict(seed=3, specular=None, fog=True, attenuation="off"),
     "blinn-16x12-albedo": dict(seed=4, specular="blinn", fog=True, kd_in_gbuffer=True,
                                shape=(16, 12), point=(3,), directional=(1, 2), spot=(3,)),
+    # modules longer than one pass of the light loop, with and without a remainder pass
+    "blinn-passes-and-remainder": dict(seed=5, specular="blinn", fog=False, attenuation="on",
+                                       point=(9, 8), directional=(5,), spot=(6,)),
 }
 
 
@@ -424,6 +427,9 @@ GRAD_CASES = {  # few light modules each: every module is one more scan to diffe
                                          kd_in_gbuffer=True, eye=(0.3, 0.2, 0.5),
                                          attenuation="off", point=(2,), directional=(1,),
                                          spot=(2,)),
+    "blinn-passes-and-remainder": dict(seed=12, specular="blinn", fog=False, maps=True,
+                                       attenuation="on", point=(9,), directional=(5,),
+                                       spot=(6,)),
 }
 H_FD = 1e-6
 RTOL_FD = 1e-6
