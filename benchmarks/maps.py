@@ -1,6 +1,6 @@
 """Per-pixel material maps: ``fitting.fit_maps`` against an optax Adam loop, and the joint fit.
 
-Run:  .venv/bin/python benchmarks/maps.py [--quick] [--repeat N] [--out DIR]
+Run:  .venv/bin/python benchmarks/maps.py [--quick] [--size N] [--repeat N] [--out DIR]
 Writes DIR/maps.json and DIR/maps.md (default DIR: benchmarks/results).
 
 The problem (issue 8): ``fitting.maps_test_problem`` at 256 x 256 (``--quick``: 48 x 48), a
@@ -30,13 +30,29 @@ Rows:
 * ``adam from fit_maps' initialisation``: the same Adam loop started from fit_maps' own
   variable-projection initialisation instead of the constant maps, to separate the two
   ingredients (the global per-pixel search, and the second-order per-pixel steps).
+* ``optimistix LM``: ``optx.LevenbergMarquardt`` over the same unknowns (the Adam rows'
+  sigmoid / softplus / 1 + softplus parameters, all 5 H W of them) and the same masked
+  residuals, its damped step solved matrix-free (the 327,680-column Jacobian is never formed:
+  ``J v`` is a linearised JVP, ``J^T w`` its transpose) by ``lx.LSMR`` or by
+  ``lx.Normal(lx.CG)`` (CG on ``J^T J + lam I``), 20 inner iterations per step; driven step
+  by step (``solver.init`` / ``solver.step``) under the same 10x time budget as Adam, from
+  the constant maps and from fit_maps' initialisation. Two things keep it from competing:
+  one trust region for all pixels, and no preconditioner (optimistix 0.1.0's damped step calls
+  ``lx.linear_solve`` without ``options``, so the per-pixel 5 x 5 blocks cannot precondition
+  the Krylov solve). ``lx.Normal(lx.CG)`` also stops with "a linear solver returned
+  non-finite output" once the damping ``lam`` falls below about ``200 eps n`` (``n`` unknowns;
+  0.12 at 32 x 32, 0.49 at 64 x 64, 7.8 at 256 x 256 in float32): lineax's CG sets its step
+  length to NaN whenever ``p^T A p <= 100 rcond r^T r`` with ``rcond = 2 eps n``, and
+  ``p^T A p / p^T p`` reaches ``lam`` along the pixels' weakly determined directions. LSMR has
+  no such test.
 * ``joint``: fit_maps with the 8 light positions free as well (24 globals), started 0.3 view-
   space units off (each light moved in a random direction; about 7% of its distance to the
   object), with the light positions' largest error beside the maps'.
 
 Wall times exclude compilation (reported separately: first call minus the median of the timed
 calls) and are medians of ``--repeat`` runs; peak memory is the process's peak resident set
-size (``getrusage``) after each phase, cumulative, in the order fit_maps, joint, adam. The
+size (``getrusage``) after each phase, cumulative, in the order fit_maps, joint, adam,
+optimistix. The
 machine is a 2-core Xeon shared with other engineers: the load average is recorded.
 """
 
@@ -57,8 +73,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import lineax as lx  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
+import optimistix as optx  # noqa: E402
 
 from fitting import _maps  # noqa: E402
 from fitting._maps import fit_maps, map_conditioning, render_images  # noqa: E402
@@ -145,6 +163,9 @@ def _unconstrained(kind, x):
     return x + np.log(-np.expm1(-x))  # softplus^-1
 
 
+TRANSFORMS = (jax.nn.sigmoid, jax.nn.softplus, lambda u: 1 + jax.nn.softplus(u))
+
+
 def grid_start(prob):
     """fit_maps' initialisation alone (the per-pixel variable-projection search)."""
     free = FREE
@@ -165,7 +186,7 @@ def bench_adam(prob, truth, constrained, budget_s, sweep, sweep_steps, chunk, st
     kinds = ("unit", "positive", "shininess")
     u0 = tuple(jnp.asarray(_unconstrained(k, x), jnp.float32) for k, x in zip(
         kinds, FREE(scene), strict=True))
-    transforms = (jax.nn.sigmoid, jax.nn.softplus, lambda u: 1 + jax.nn.softplus(u))
+    transforms = TRANSFORMS
     n_res = float(np.sum(valid) * targets.shape[0] * 3)
 
     def physical(u):
@@ -222,12 +243,112 @@ def bench_adam(prob, truth, constrained, budget_s, sweep, sweep_steps, chunk, st
     return row, table
 
 
+def optx_solver(linear: str, cg_steps: int):
+    """optimistix LM with a matrix-free lineax solver for the damped step (never a matrix).
+
+    The step solves ``[J; sqrt(lam) I] d = [r; 0]`` in the least-squares sense, ``J`` the
+    Jacobian as a linearised JVP (optimistix's ``jac="fwd"``: ``J v`` a JVP, ``J^T w`` its
+    transpose), ``cg_steps`` iterations per step, no tolerance (``rtol = atol = 0``: a
+    truncated inner solve that lineax then reports as successful, so the LM never stops on
+    it). ``linear``: ``"normal_cg"``: ``lx.Normal(lx.CG(...))``, CG on
+    ``(J^T J + lam I) d = J^T r``; ``"lsmr"``: ``lx.LSMR`` on the stacked system, condition
+    limit off (a finite ``conlim`` ends the whole LM solve once the damped system's condition
+    estimate exceeds it).
+    """
+    if linear == "normal_cg":
+        inner = lx.Normal(lx.CG(rtol=0.0, atol=0.0, max_steps=cg_steps))
+    elif linear == "lsmr":
+        inner = lx.LSMR(rtol=0.0, atol=0.0, max_steps=cg_steps, conlim=float("inf"))
+    else:
+        raise ValueError(f"linear must be 'normal_cg' or 'lsmr', got {linear!r}")
+    return optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10, linear_solver=inner)
+
+
+def bench_optx(prob, truth, constrained, budget_s, linear="lsmr", cg_steps=20, chunk=5,
+               start=None, label="optimistix LM"):
+    """optimistix's LM over the Adam baseline's unknowns and residuals, under a time budget.
+
+    Unknowns: the same sigmoid / softplus / 1 + softplus parameters as :func:`bench_adam`
+    (all ``5 H W`` of them, one pytree of three (H, W, c) arrays); residuals the masked
+    ``render_images(scene) - targets`` of shape (N, H, W, 3), whose 0.5 * sum of squares
+    optimistix minimises (Adam's loss times ``n_res / 2``: the same minimiser). The solver is
+    driven step by step (``solver.init`` / ``solver.step``, ``chunk`` steps per jitted call,
+    the trust-region state carried across calls) so it can be stopped on the same wall-time
+    budget as Adam; every LM step (accepted or not) counts as an iteration. Returns the row.
+    """
+    scene, gbuffer = (prob.initial if start is None else start), prob.gbuffer
+    targets = jnp.asarray(prob.targets)
+    valid = jnp.asarray(gbuffer.mask)
+    kinds = ("unit", "positive", "shininess")
+    u0 = tuple(jnp.asarray(_unconstrained(k, x), jnp.float32) for k, x in zip(
+        kinds, FREE(scene), strict=True))
+    physical = lambda u: tuple(f(x) for f, x in zip(TRANSFORMS, u, strict=True))  # noqa: E731
+
+    def fn(u, args):
+        s = eqx.tree_at(FREE, scene, physical(u))
+        return jnp.where(valid[None, ..., None], render_images(s, gbuffer) - targets, 0), None
+
+    solver = optx_solver(linear, cg_steps)
+    tags = frozenset()
+    f_struct, aux_struct = jax.eval_shape(lambda: fn(u0, None))
+    state0 = solver.init(fn, u0, None, {}, f_struct, aux_struct, tags)
+    dyn0, static = eqx.partition(state0, eqx.is_array)
+
+    @eqx.filter_jit
+    def run(u, dyn, done):
+        def body(_, c):
+            u, dyn, done = c
+            state = eqx.combine(static, dyn)
+            new_u, new_state, _ = solver.step(fn, u, None, {}, state, tags)
+            stop, result = solver.terminate(fn, new_u, None, {}, new_state, tags)
+            new_dyn, _ = eqx.partition(new_state, eqx.is_array)
+            keep = lambda a, b: jax.tree_util.tree_map(  # noqa: E731
+                lambda x, y: jnp.where(done, x, y), a, b)
+            # optimistix's own loop ends on termination or on any non-successful result
+            # (e.g. the linear solver's non-finite output); so does this one.
+            stop = stop | (result != optx.RESULTS.successful)
+            return keep(u, new_u), keep(dyn, new_dyn), done | stop
+        return jax.lax.fori_loop(0, chunk, body, (u, dyn, done))
+
+    jax.block_until_ready(run(u0, dyn0, jnp.asarray(False)))  # compile
+    u, dyn, done = u0, dyn0, jnp.asarray(False)
+    steps, elapsed, t_target = 0, 0.0, None
+    while elapsed < budget_s and not bool(done):
+        t0 = time.perf_counter()
+        u, dyn, done = jax.block_until_ready(run(u, dyn, done))
+        elapsed += time.perf_counter() - t0
+        steps += chunk
+        e, _ = map_errors(physical(u), truth, constrained)
+        if e < TARGET:
+            t_target = elapsed
+            break
+    state = eqx.combine(static, dyn)
+    finite = all(bool(jnp.all(jnp.isfinite(x))) for x in u)
+    e, p = map_errors(physical(u), truth, constrained) if finite else (float("nan"),) * 2
+    what = {"lsmr": "lx.LSMR", "normal_cg": "lx.Normal(lx.CG)"}[linear]
+    return dict(method=f"{label} ({what}, {cg_steps} inner steps)", iterations=int(state.num_steps),
+                accepted=int(state.num_accepted_steps), wall_s=elapsed, compile_s=None,
+                error=e, max_pointwise=p, converged=t_target is not None,
+                time_to_target_s=t_target, damping=float(1 / state.search_state.step_size),
+                result=optx.RESULTS[state.result].split("\n")[0], stopped=bool(done),
+                peak_rss_mb=peak_rss_mb())
+
+
 def summary(adam, t_ref) -> str:
     if adam["time_to_target_s"] is not None:
         return (f"{adam['method']} reached {TARGET:g} after {adam['time_to_target_s']:.2f} s: "
                 f"fit_maps is {adam['time_to_target_s'] / t_ref:.1f}x faster to that error.")
+    if adam.get("stopped"):
+        return (f"{adam['method']} stopped after {adam['iterations']} steps "
+                f"({adam['accepted']} accepted, {adam['wall_s']:.2f} s) at error "
+                f"{adam['error']:.2e}: {adam['result'] or 'converged by its own test'}.")
+    if "accepted" in adam:
+        extra = (f" ({adam['accepted']} accepted; final damping {adam['damping']:.2g})")
+    else:
+        extra = ""
     return (f"{adam['method']} did not reach {TARGET:g} in 10x fit_maps' time to it "
-            f"({10 * t_ref:.2f} s): error {adam['error']:.2e} after {adam['iterations']} steps, "
+            f"({10 * t_ref:.2f} s): error {adam['error']:.2e} after {adam['iterations']} steps"
+            f"{extra}, "
             "so fit_maps is more than 10x faster to that error.")
 
 
@@ -265,10 +386,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="48 x 48, short Adam run (a test)")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--size", type=int, default=None, help="maps size (default 256, quick 48)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", False)
-    size = 48 if args.quick else 256
+    size = args.size or (48 if args.quick else 256)
     repeat = 1 if args.quick else args.repeat
 
     prob = maps_test_problem(size, size, 8, seed=0)  # lights known
@@ -289,8 +411,16 @@ def main(argv=None) -> int:
                                        sweep=sweep, sweep_steps=40 if args.quick else 200,
                                        chunk=20, start=grid_start(prob),
                                        label="adam from fit_maps' initialisation")
-    rows = [r for r in (lm, lm_target, joint, adam, adam_grid) if r is not None]
-    speedup = " ".join(summary(r, t_ref) for r in (adam, adam_grid))
+    grid = grid_start(prob)
+    optx_rows = [
+        bench_optx(prob, truth, constrained, 10 * t_ref, linear="lsmr"),
+        bench_optx(prob, truth, constrained, 10 * t_ref, linear="lsmr", start=grid,
+                   label="optimistix LM from fit_maps' initialisation"),
+        bench_optx(prob, truth, constrained, 10 * t_ref, linear="normal_cg", start=grid,
+                   label="optimistix LM from fit_maps' initialisation"),
+    ]
+    rows = [r for r in (lm, lm_target, joint, adam, adam_grid, *optx_rows) if r is not None]
+    speedup = " ".join(summary(r, t_ref) for r in (adam, adam_grid, *optx_rows))
     meta = dict(date=datetime.datetime.now().isoformat(timespec="seconds"),
                 cpus=os.cpu_count(), load=round(os.getloadavg()[0], 1), jax=jax.__version__,
                 python=platform.python_version(), size=size, lights=8,

@@ -442,4 +442,16 @@ def test_benchmark_quick(tmp_path):
     joint = rows["joint"]
     assert joint["error"] < 1e-3 and joint["light_error"] < 1e-4 < joint["light_error_start"]
     assert rows["adam"]["error"] > rows["fit_maps"]["error"]
+    # optimistix LM rows: the constant-maps start and both linear solvers from fit_maps' start.
+    optx_rows = [r for r in data["rows"] if r["method"].startswith("optimistix LM")]
+    assert len(optx_rows) == 3
+    assert {"lx.LSMR" in r["method"] for r in optx_rows} == {True, False}
+    for r in optx_rows:
+        assert r["iterations"] >= r["accepted"] >= 1
+        assert np.isfinite(r["error"]) and r["error"] > rows["fit_maps"]["error"]
+        # the time budget: 10x fit_maps' time to the target, unless it stopped or got there
+        budget = 10 * rows["fit_maps to 0.001"]["wall_s"]
+        assert r["stopped"] or r["converged"] or r["wall_s"] >= budget
+        if "lx.LSMR" in r["method"]:
+            assert r["result"] == "", r["result"]  # LSMR never reports a failed step
     assert (tmp_path / "maps.md").read_text().startswith("# Per-pixel material maps")
