@@ -15,6 +15,7 @@ from ._batch import batch_mesh as batch_mesh
 from ._batch import fit_batch as fit_batch
 from ._maps import MapConditioning as MapConditioning
 from ._maps import MapsResult as MapsResult
+from ._maps import MapsRESULTS as MapsRESULTS
 from ._maps import fit_maps as fit_maps
 from ._maps import map_conditioning as map_conditioning
 from ._maps import render_images as render_images

@@ -114,7 +114,6 @@ from typing import Any, Literal, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
@@ -131,11 +130,13 @@ from ._maps_linalg import (
     extreme_eigenvalues,
     max0,
     min0,
+    pcg,
     spd_matvec,
     sum0,
 )
 
-__all__ = ["fit_maps", "MapsResult", "map_conditioning", "MapConditioning", "render_images"]
+__all__ = ["fit_maps", "MapsResult", "MapsRESULTS", "map_conditioning", "MapConditioning",
+           "render_images"]
 
 # ------------------------------------------------------------------------------------------------
 # constraints by field name
@@ -598,6 +599,8 @@ class _State(NamedTuple):
     pred: Array  # () predicted decrease of F
     done: Array  # (H, W) bool: pixel converged (or not in the mask)
     counts: Array  # (H, W) bool: pixel must converge for the solve to stop (see _iterate)
+    stalled: Array  # (H, W) bool: stopped by the damping cap while its step was not small
+    failed: Array  # () bool: the linear solve of the coupled step failed (see _solve_step)
     finished: Array  # () bool
     step: Array  # () int: evaluations so far (the first is the initial point)
 
@@ -650,13 +653,17 @@ def _init_state(problem: _Problem, tm: Array, tg: Array, opts: _Options,
         cost=inf, cost_total=jnp.asarray(jnp.inf, dt),
         lam=jnp.full(shape, opts.lam0, dt) if lam is None else lam, nu=jnp.full(shape, 2.0, dt),
         tm_c=tm, tg_c=tg, pred_p=inf, pred=jnp.asarray(jnp.inf, dt),
-        done=~problem.valid, counts=problem.valid, finished=jnp.array(False),
-        step=jnp.array(0),
+        done=~problem.valid, counts=problem.valid, stalled=jnp.zeros(shape, bool),
+        failed=jnp.array(False), finished=jnp.array(False), step=jnp.array(0),
     )
 
 
 def _solve_step(problem: _Problem, st: _State, opts: _Options, lam_g: Array | None = None):
     """The damped Gauss-Newton step (dm (K, H, W), dg (G,)) and its predicted cost decrease.
+
+    Returns ``(dm, dg, pred_p (H, W), pred (), gram (K, K, H, W), solve_failed ())``;
+    ``solve_failed`` (coupled problems only) says that the step is not finite or that the CG
+    solve broke down before its first step, so that the step carries no information.
 
     Normal equations ``(M + lam D) d = -grad`` with Marquardt scaling ``D = diag(M)``, solved in
     the scaled variables ``x = D^(1/2) d``: ``(D^-1/2 M D^-1/2 + lam I) x = -D^-1/2 grad``. The
@@ -711,6 +718,7 @@ def _solve_step(problem: _Problem, st: _State, opts: _Options, lam_g: Array | No
     arrow = arrow_factor(a_hat + eye * (diag_smooth * s**2)[None], c_hat, b_hat)
     if not smooth:
         xm, xg = arrow_apply(arrow, rhs_m, rhs_g)
+        solve_failed = jnp.array(False)  # per pixel: a non-finite step is rejected per pixel
     else:
         def matvec(x):
             xm_, xg_ = x if g else (x, None)
@@ -726,13 +734,13 @@ def _solve_step(problem: _Problem, st: _State, opts: _Options, lam_g: Array | No
             return arrow_apply(arrow, *x) if g else arrow_apply(arrow, x, None)[0]
 
         rhs = (rhs_m, rhs_g) if g else rhs_m
-        structure = jax.eval_shape(lambda: rhs)
-        tags = lx.positive_semidefinite_tag
-        op = lx.FunctionLinearOperator(matvec, structure, tags)
-        pre = lx.FunctionLinearOperator(precond, structure, tags)
-        solver = lx.CG(rtol=opts.cg_rtol, atol=0.0, max_steps=opts.cg_max_steps)
-        sol = lx.linear_solve(op, rhs, solver, options={"preconditioner": pre}, throw=False)
-        xm, xg = sol.value if g else (sol.value, None)
+        # Our own PCG, not lineax.CG: lineax's breakdown test scales with the number of
+        # unknowns and fires on this well-posed system in float32 from about 64 x 64 on (see
+        # _maps_linalg.pcg). A breakdown before the first step (non-finite inputs) leaves the
+        # step 0: the solve has failed, and the caller must not read the zero step as converged.
+        sol = pcg(matvec, precond, rhs, rtol=opts.cg_rtol, max_steps=opts.cg_max_steps)
+        xm, xg = sol.x if g else (sol.x, None)
+        solve_failed = sol.breakdown & (sol.steps <= 1)
 
     lo, hi = problem.bounds_m(dt)
     dm = _limit_step(theta, s * xm, lo, hi)
@@ -759,7 +767,10 @@ def _solve_step(problem: _Problem, st: _State, opts: _Options, lam_g: Array | No
         pred = pred - jnp.sum(ox * (2 * dx + ex) * ex) - jnp.sum(oy * (2 * dy + ey) * ey)
     if g and problem.has_prior:
         pred = pred - jnp.sum(problem.prior_wg * (2 * (st.tg - problem.prior_g) + dg) * dg)
-    return dm, dg, pred_p, pred, a
+    solve_failed = solve_failed | ~jnp.all(jnp.isfinite(dm)) | ~jnp.all(jnp.isfinite(dg))
+    if problem.separable:
+        solve_failed = jnp.array(False)
+    return dm, dg, pred_p, pred, a, solve_failed
 
 
 def _reduced_step(problem: _Problem, st: _State, w: Array, lam_g: Array, opts: _Options):
@@ -880,7 +891,7 @@ def _iterate(problem: _Problem, st: _State, opts: _Options) -> _State:
         cost_total = sel(total_c, st.cost_total)
     st = st._replace(tm=tm, r=r, jm=jm, cost=cost, cost_total=cost_total, lam=lam, nu=nu)
 
-    dm, _, pred_p, pred, gram = _solve_step(problem, st, opts)
+    dm, _, pred_p, pred, gram, solve_failed = _solve_step(problem, st, opts)
     # Converged: the proposed step is small in every channel (Cauchy-style, as optimistix), or
     # nothing is left that float arithmetic can resolve (predicted decrease below 4 eps of the
     # cost).
@@ -902,17 +913,27 @@ def _iterate(problem: _Problem, st: _State, opts: _Options) -> _State:
     well_posed = gram * scale[:, None] * scale[None, :] + eye * (reg * scale**2)[None]
     ev_min, _ = extreme_eigenvalues(well_posed, iters=8)
     counts = problem.valid & (ev_min >= opts.constrained_tol**2)
+    # A pixel (or, coupled, the whole problem) whose damping reached its cap without a small
+    # step has *stalled*: no step was accepted however short, e.g. because every step was
+    # non-finite. That ends its iterations, but it has not converged (MapsRESULTS.stalled).
     if problem.separable:
         # Done pixels are frozen (their next steps are 0); unconstrained pixels keep iterating
         # while the loop runs, but do not hold it up.
-        done = st.done | small | (lam >= _LAM_MAX)
+        capped = ~st.done & (lam >= _LAM_MAX) & ~small
+        done = st.done | small | capped
+        stalled = st.stalled | capped
+        failed = st.failed
         finished = jnp.all(done | ~counts)
     else:
-        stalled = ((pred >= 0) & (pred <= 4 * eps * cost_total)) | (lam.reshape(-1)[0] >= _LAM_MAX)
-        done = small | stalled
-        finished = jnp.all(small | ~counts) | stalled
+        no_gain = (pred >= 0) & (pred <= 4 * eps * cost_total)
+        converged = jnp.all(small | ~counts) | no_gain
+        capped = (lam.reshape(-1)[0] >= _LAM_MAX) & ~converged
+        done = small | no_gain
+        stalled = capped & ~small
+        failed = solve_failed  # stop at once: more damping does not mend a non-finite solve
+        finished = converged | capped | failed
     return st._replace(tm_c=tm + dm, pred_p=pred_p, pred=pred, done=done, counts=counts,
-                       finished=finished, step=st.step + 1)
+                       stalled=stalled, failed=failed, finished=finished, step=st.step + 1)
 
 
 def _run_maps(problem: _Problem, tm0: Array, lam0: Array | None, max_steps: Array,
@@ -932,6 +953,8 @@ class _Outer(NamedTuple):
     lam_g: Array
     nu_g: Array
     polish: Array  # () bool: the globals have converged; one last maps solve to follow
+    stalled: Array  # () bool: the globals' damping reached its cap without a small step
+    failed: Array  # () bool: a step of the globals was not finite
     finished: Array
     step: Array  # outer steps so far (the first is the initial inner solve)
     inner_steps: Array  # inner iterations, summed
@@ -970,12 +993,14 @@ def _outer_iterate(problem: _Problem, ost: _Outer, opts: _Options) -> _Outer:
     if problem.smooth_kind is None:
         view = inner._replace(tg=ost.tg, jp=ost.jp)
         dm, dg, pred = _reduced_step(problem, view, w, ost.lam_g, opts)
+        bad = jnp.array(False)
     else:  # coupled maps: the arrow system with CG (see _solve_step)
         view = inner._replace(tg=ost.tg, jp=ost.jp * w[None, None], lam=lam_p,
                               done=jnp.zeros_like(inner.done))
-        dm, dg, pred_p, pred, _ = _solve_step(problem, view, opts, lam_g=ost.lam_g)
+        dm, dg, pred_p, pred, _, bad = _solve_step(problem, view, opts, lam_g=ost.lam_g)
         pred = pred - jnp.sum(jnp.where(problem.valid & ~w, pred_p, 0))
     still = first | polish
+    bad = ~still & (bad | ~jnp.all(jnp.isfinite(dg)))
     dm, dg = jnp.where(still, 0, dm), jnp.where(still, 0, dg)
     tg_c = ost.tg + dg
     n_inner = jnp.where(polish, opts.max_steps, opts.inner_steps)
@@ -1015,10 +1040,12 @@ def _outer_iterate(problem: _Problem, ost: _Outer, opts: _Options) -> _Outer:
     small_g = jnp.max(jnp.abs(dg) - 1e-2 * opts.rtol * jnp.abs(ost.tg),
                       initial=0.0) <= 1e-2 * opts.atol
     eps = jnp.finfo(tg.dtype).eps
-    converged_g = ~first & (small_g | ((pred >= 0) & (pred <= 4 * eps * total))
-                            | (lam_g >= _LAM_MAX))
+    settled = small_g | ((pred >= 0) & (pred <= 4 * eps * total))
+    stalled = ~first & ~settled & (lam_g >= _LAM_MAX)  # see _iterate; not converged
+    converged_g = ~first & (settled | stalled | bad)
     return _Outer(inner=inner, tg=tg, jp=jp, lam_g=lam_g, nu_g=nu_g,
-                  polish=~polish & converged_g, finished=polish, step=ost.step + 1,
+                  polish=~polish & converged_g, stalled=jnp.where(polish, ost.stalled, stalled),
+                  failed=ost.failed | bad, finished=polish, step=ost.step + 1,
                   inner_steps=ost.inner_steps + cand.step - 1)
 
 
@@ -1160,11 +1187,16 @@ def _grid_init(problem: _Problem, tm: Array, tg: Array, grid: Array | None) -> A
         slot = jnp.minimum(i, n - 1)
         costs = jax.lax.dynamic_update_index_in_dim(
             costs, jnp.where(i < n, cost, costs[slot]), slot, 0)
-        better = cost < best_cost
+        # A candidate must beat the incumbent by more than rounding: a pixel no light reaches
+        # has the same cost for every candidate (its columns are 0), and a 1-ulp difference
+        # between two compiled renders must not replace its given values (measured: the cost
+        # of the given values 1e-40 against an exact 0, which moved kd from 0.5 to 0.02).
+        better = cost < best_cost - margin
         best = jnp.where(better[None], th, best)
         return (best, jnp.where(better, cost, best_cost), costs), None
 
     given_cost = _pixel_cost(problem, problem.residual(tm, tg), tm)  # the start itself
+    margin = 16 * eps * (given_cost + eps * problem.target_energy)
     init = (tm, given_cost, jnp.full((n,) + tm.shape[1:], jnp.inf, dt))
     (best, _, _), _ = jax.lax.scan(body, init, jnp.arange(n + 3))
     return best
@@ -1184,27 +1216,32 @@ def _solve(problem: _Problem, tm0: Array, tg0: Array, opts: _Options, throw: boo
     if problem.n_globals == 0:
         st = _run_maps(problem, tm0, None, opts.max_steps, opts)
         tg, finished, steps, outer_steps = tg0, st.finished, st.step - 1, jnp.array(0)
+        stalled_g = failed_g = jnp.array(False)
     else:
         dt = tm0.dtype
         inner0 = _init_state(problem.freeze_globals(tg0), tm0, tg0[:0], opts)
         ost = _Outer(inner=inner0, tg=tg0,
                      jp=jnp.zeros((len(problem.probes),) + problem.targets.shape, dt),
                      lam_g=opts.lam0, nu_g=jnp.asarray(2.0, dt), polish=jnp.array(False),
+                     stalled=jnp.array(False), failed=jnp.array(False),
                      finished=jnp.array(False), step=jnp.array(0), inner_steps=jnp.array(0))
         ost = jax.lax.while_loop(lambda o: (o.step <= opts.max_steps + 1) & ~o.finished,
                                  lambda o: _outer_iterate(problem, o, opts), ost)
         st, tg = ost.inner, ost.tg
         finished = ost.finished & st.finished
         steps, outer_steps = ost.inner_steps, ost.step - 2
+        stalled_g, failed_g = ost.stalled, ost.failed
+    unconverged = st.counts & (~st.done | st.stalled | st.failed)
+    result = MapsRESULTS.where(
+        st.failed | failed_g, MapsRESULTS.linear_solve_failed,
+        MapsRESULTS.where(jnp.any(st.counts & st.stalled) | stalled_g, MapsRESULTS.stalled,
+                          MapsRESULTS.where(finished, MapsRESULTS.successful,
+                                            MapsRESULTS.max_steps_reached)))
     if throw:
-        tm = eqx.error_if(
-            st.tm, ~finished,
-            "fit_maps: the solve did not converge within max_steps; raise max_steps or pass "
-            "throw=False to get the last iterate (see MapsResult.converged)")
-        st = st._replace(tm=tm)
+        st = st._replace(tm=result.error_if(st.tm, result != MapsRESULTS.successful))
     cond = _conditioning_from(problem, st.tm, st.jm, opts.constrained_tol)
     cost = st.cost_total + _global_prior_cost(problem, tg)
-    return st, tg, cond, jnp.sum(st.r**2), cost, finished, steps, outer_steps
+    return st, tg, cond, jnp.sum(st.r**2), cost, result, unconverged, steps, outer_steps
 
 
 def _conditioning_from(problem: _Problem, theta: Array, jm: Array, tol: float):
@@ -1240,6 +1277,24 @@ def _default_min_lit(problem: _Problem) -> int:
 # ------------------------------------------------------------------------------------------------
 
 
+class MapsRESULTS(eqx.Enumeration):
+    """How a :func:`fit_maps` solve ended (``MapsResult.result``; its text is ``message``)."""
+
+    successful = ""
+    max_steps_reached = (
+        "fit_maps: the solve did not converge within max_steps; raise max_steps or pass "
+        "throw=False to get the last iterate (see MapsResult.converged)")
+    stalled = (
+        "fit_maps: the solve stalled: the Levenberg-Marquardt damping reached its cap (1e12) "
+        "with no step accepted, while the steps of pixels the data constrain (or of the "
+        "globals) were not small; the last accepted iterate is not a converged solution "
+        "(see MapsResult.n_unconverged)")
+    linear_solve_failed = (
+        "fit_maps: the linear solve of a step failed (non-finite values, or the CG solve of the "
+        "smoothness-coupled step broke down before its first step); the last accepted iterate "
+        "is returned (pass throw=False to get it)")
+
+
 class MapsResult(eqx.Module):
     """The result of :func:`fit_maps`.
 
@@ -1262,8 +1317,12 @@ class MapsResult(eqx.Module):
             a joint fit).
         global_iterations: steps of the globals (joint fit; 0 otherwise).
         converged: whether every pixel that the data constrain (at the final iterate; every pixel
-            when a prior or smoothness is on), and the globals, met a convergence criterion.
-        n_unconverged: number of such pixels that did not.
+            when a prior or smoothness is on), and the globals, met a convergence criterion;
+            ``result == MapsRESULTS.successful``.
+        n_unconverged: number of such pixels that did not (a stalled pixel counts).
+        result: a :class:`MapsRESULTS` item: ``successful``, ``max_steps_reached``,
+            ``stalled`` (damping at its cap without an accepted step) or
+            ``linear_solve_failed``; ``message`` is its text.
     """
 
     scene: dl.Scene
@@ -1279,6 +1338,12 @@ class MapsResult(eqx.Module):
     global_iterations: Array
     converged: Array
     n_unconverged: Array
+    result: MapsRESULTS
+
+    @property
+    def message(self) -> str:
+        """Why the solve ended, in words ("" when it converged)."""
+        return MapsRESULTS[self.result]
 
 
 def _per_leaf(value, n: int, name: str) -> list:
@@ -1511,8 +1576,10 @@ def fit_maps(
             pixel drifting to shininess 1 and kd 1, where ``ks (N.H)`` mimics diffuse light).
             ``"given"``: start from the scene's values as they are.
         shininess_grid: the shininess values tried by ``init="grid"``.
-        throw: raise if the solve has not converged within ``max_steps`` (as optimistix does);
-            with ``throw=False`` the last iterate is returned with ``converged=False``.
+        throw: raise if the solve has not converged within ``max_steps``, stalled, or a linear
+            solve failed (as optimistix does; the error names the cause, see
+            :class:`MapsRESULTS`); with ``throw=False`` the last iterate is returned with
+            ``converged=False`` and ``result`` / ``message`` saying why.
 
     Returns:
         A :class:`MapsResult`.
@@ -1551,8 +1618,8 @@ def fit_maps(
         grid=None if init == "given" else num(np.asarray(shininess_grid, float)),
         constrained_tol=num(constrained_tol), inner_steps=jnp.asarray(int(inner_steps)),
     )
-    st, tg, (sigma_min, condition, lit), data_cost, cost, finished, steps, outer = _solve(
-        problem, tm0, tg0, opts, throw)
+    st, tg, (sigma_min, condition, lit), data_cost, cost, result, unconverged, steps, outer = (
+        _solve(problem, tm0, tg0, opts, throw))
     min_lit = _default_min_lit(problem) if min_lit_images is None else int(min_lit_images)
     fitted = jax.tree_util.tree_leaves(problem.with_physical(st.tm, tg))
     flat, treedef = jax.tree_util.tree_flatten((scene, gbuffer))
@@ -1568,17 +1635,16 @@ def fit_maps(
         sigma_min, condition, lit = (
             jnp.full(valid.shape, fill, x.dtype).reshape(-1).at[compact].set(x[0]).reshape(
                 valid.shape) for x, fill in ((sigma_min, 0), (condition, jnp.inf), (lit, 0)))
-        done = jnp.zeros(valid.shape, bool).reshape(-1).at[compact].set(
-            (st.counts & ~st.done)[0]).reshape(valid.shape)
-    else:
-        done = st.counts & ~st.done
+        unconverged = jnp.zeros(valid.shape, bool).reshape(-1).at[compact].set(
+            unconverged[0]).reshape(valid.shape)
     params = tuple(flat[leaf.index] for leaf in problem.leaves)
     return MapsResult(
         scene=new_scene, gbuffer=new_gbuffer, params=params,
         sigma_min=sigma_min, condition=condition, lit_images=lit,
         constrained=_constrained(valid, sigma_min, lit, constrained_tol, min_lit),
         cost=cost, data_cost=data_cost, iterations=steps, global_iterations=outer,
-        converged=finished, n_unconverged=jnp.sum(done),
+        converged=result == MapsRESULTS.successful, n_unconverged=jnp.sum(unconverged),
+        result=result,
     )
 
 

@@ -22,7 +22,8 @@ size (P K) x (P K) is ever formed.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +33,7 @@ from jaxtyping import Array, Float
 __all__ = [
     "cholesky", "cholesky_solve", "spd_matvec", "ArrowFactor", "arrow_factor", "arrow_apply",
     "arrow_solve", "block_gram", "block_tdot", "block_dot", "sum0", "max0", "min0",
-    "extreme_eigenvalues",
+    "extreme_eigenvalues", "PCGResult", "pcg",
 ]
 
 
@@ -235,3 +236,101 @@ def extreme_eigenvalues(a: Float[Array, "k k *b"], iters: int = 30) -> tuple[Arr
     v0 = normalise(jnp.broadcast_to(start, (k,) + a.shape[2:]))
     v, w = jax.lax.fori_loop(0, iters, body, (v0, v0))  # a loop, not unrolled: compile time
     return jnp.maximum(rayleigh(v), 0), jnp.maximum(rayleigh(w), 0)
+
+
+# ------------------------------------------------------------------------------------------------
+# preconditioned conjugate gradients
+# ------------------------------------------------------------------------------------------------
+
+
+class PCGResult(NamedTuple):
+    """What :func:`pcg` returns."""
+
+    x: Any  # the solution, same pytree structure as b
+    steps: Array  # () int: CG iterations taken
+    converged: Array  # () bool: the tolerance was met
+    breakdown: Array  # () bool: stopped because p^T A p <= 0 or a value was not finite
+
+
+def _tree_dot(u, v) -> Array:
+    return sum(jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(u),
+                                             jax.tree_util.tree_leaves(v), strict=True))
+
+
+def _tree_all(f, *trees) -> Array:
+    return jnp.all(jnp.stack([jnp.all(f(*leaves)) for leaves in zip(
+        *(jax.tree_util.tree_leaves(t) for t in trees), strict=True)]))
+
+
+def pcg(matvec: Callable, precond: Callable, b: Any, *, rtol: Array, max_steps: int,
+        stabilise_every: int = 10) -> PCGResult:
+    """Solve ``A x = b`` by preconditioned conjugate gradients, from ``x = 0``.
+
+    ``A`` (``matvec``) must be symmetric positive definite and ``M^-1`` (``precond``) symmetric
+    positive definite; both act on pytrees shaped like ``b``. The recurrence is the textbook one
+    (Saad, Iterative Methods, alg. 9.1): ``alpha = r^T z / p^T A p``, ``x += alpha p``,
+    ``r -= alpha A p``, ``z = M^-1 r``, ``p = z + (r^T z)_new / (r^T z)_old p``, with the
+    residual recomputed as ``b - A x`` every ``stabilise_every`` steps.
+
+    Stops when ``|r_i| <= rtol |b_i|`` and ``|alpha p_i| <= rtol |x_i|`` for every element i
+    (the criterion of ``lineax.CG`` with ``atol = 0``), after ``max_steps`` steps, or at a
+    *breakdown*: ``p^T A p <= 0`` or a non-finite inner product. At a breakdown the last iterate
+    (finite, and for a positive definite A a descent direction of ``x^T A x / 2 - b^T x``, like
+    every CG iterate from 0) is returned; a breakdown at the first step returns ``x = 0``.
+
+    Why not ``lineax.CG``: its breakdown test (lineax 0.1.1) is
+    ``|p^T A p| > 100 rcond r^T z`` with ``rcond = 2 eps n`` (n unknowns), i.e. it requires
+    the Rayleigh quotient ``p^T A p / p^T M p`` (which is ``>= lambda_min(M^-1 A)``) to exceed
+    ``200 eps n``. For a block-Jacobi preconditioner that quotient lies in (0, 2) by
+    construction; in float32 ``200 eps n`` is 1.95 for 128 x 128 x 5 unknowns, so lineax
+    returned NaN at its first step (measured quotient 1.18).
+
+    The system is solved for ``b / max|b|`` and the solution scaled back (exact: CG is linear
+    in b), so the inner products of long float32 vectors neither underflow nor overflow.
+    """
+    leaves = jax.tree_util.tree_leaves(b)
+    dt = jnp.result_type(*leaves)
+    beta = jnp.max(jnp.stack([jnp.max(jnp.abs(x), initial=0.0) for x in leaves]))
+    beta = jnp.where(jnp.isfinite(beta) & (beta > 0), beta, jnp.ones((), dt))
+    b = jax.tree_util.tree_map(lambda v: v / beta, b)
+    zero = jax.tree_util.tree_map(jnp.zeros_like, b)
+    z0 = precond(b)
+    gamma0 = _tree_dot(b, z0)
+
+    def done(r, d, x):
+        small_r = _tree_all(lambda ri, bi: jnp.abs(ri) <= rtol * jnp.abs(bi), r, b)
+        small_d = _tree_all(lambda di, xi: jnp.abs(di) <= rtol * jnp.abs(xi), d, x)
+        return small_r & small_d
+
+    def body(carry):
+        x, r, p, gamma, step, _, _ = carry
+        q = matvec(p)
+        curv = _tree_dot(p, q)
+        ok = jnp.isfinite(curv) & (curv > 0) & jnp.isfinite(gamma) & (gamma > 0)
+        alpha = jnp.where(ok, gamma / jnp.where(ok, curv, 1), 0)
+        d = jax.tree_util.tree_map(lambda v: alpha * v, p)
+        x_new = jax.tree_util.tree_map(jnp.add, x, d)
+        step = step + 1
+        r_new = jax.lax.cond(
+            step % stabilise_every == 0,
+            lambda: jax.tree_util.tree_map(jnp.subtract, b, matvec(x_new)),
+            lambda: jax.tree_util.tree_map(lambda u, v: u - alpha * v, r, q))
+        z = precond(r_new)
+        gamma_new = _tree_dot(r_new, z)
+        ok = ok & _tree_all(jnp.isfinite, x_new) & jnp.isfinite(gamma_new)
+        ratio = gamma_new / jnp.where(ok, gamma, 1)
+        p_new = jax.tree_util.tree_map(lambda u, v: u + ratio * v, z, p)
+        conv = ok & (done(r_new, d, x_new) | (gamma_new <= 0))
+        keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
+            lambda u, v: jnp.where(ok, u, v), new, old)
+        return (keep(x_new, x), keep(r_new, r), keep(p_new, p), jnp.where(ok, gamma_new, gamma),
+                step, conv, ~ok)
+
+    def cond(carry):
+        *_, step, conv, broke = carry
+        return (step < max_steps) & ~conv & ~broke
+
+    init = (zero, b, z0, gamma0, jnp.zeros((), jnp.int32), gamma0 == 0, ~jnp.isfinite(gamma0))
+    x, _, _, _, steps, conv, broke = jax.lax.while_loop(cond, body, init)
+    x = jax.tree_util.tree_map(lambda v: v * beta, x)
+    return PCGResult(x=x, steps=steps, converged=conv, breakdown=broke)

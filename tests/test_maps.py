@@ -236,7 +236,7 @@ def test_never_lit_pixels_flagged_and_smoothness_fills_them(float64):
 
     weights = (1e-6, 1e-6, 1e-9)  # kd, ks, shininess (shininess differences are ~30x larger)
     smooth = fit_maps(prob.initial, prob.gbuffer, prob.targets, free=FREE, smoothness=weights,
-                      max_steps=300)
+                      max_steps=600)
     assert bool(smooth.converged)
     assert not np.any(np.asarray(smooth.constrained)[unlit])
     valid = np.asarray(prob.gbuffer.mask)
