@@ -166,8 +166,9 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
                  with_eye: bool) -> Array:
     """Sum over one light module's lights, ``(3, *b)``.
 
-    Reduced by a ``scan`` over passes of ``k = min(_LIGHTS_PER_PASS, N)`` lights (unrolled
-    inside a pass), then one more unrolled pass over the ``N mod k`` remaining lights. Each pass
+    ``N <= _LIGHTS_PER_PASS``: one unrolled pass. Otherwise a ``scan`` over passes of
+    ``k = _LIGHTS_PER_PASS`` lights (unrolled inside a pass), then one more unrolled pass over
+    the ``N mod k`` remaining lights. Each pass
     builds its :class:`_Pixels` from ``samples`` itself (see ``_pixels``); ``samples`` rides in
     the carry behind an ``optimization_barrier`` so XLA cannot hoist that work out of the loop.
 
@@ -198,14 +199,20 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
         total, smp = carry
         return (total + contribution(lt, smp), smp), None
 
+    zero = jnp.zeros(shape, samples.normal[0].dtype)
+    if light.count <= _LIGHTS_PER_PASS:
+        # One pass, no loop: nothing to hoist, and XLA fuses the input slicing in as well.
+        total, _ = jax.lax.scan(lambda t, lt: (t + contribution(lt, samples), None), zero, light,
+                                unroll=True)
+        return total
+
     def one_pass(carry, lts):
         total, smp = carry
         smp, lts = jax.lax.optimization_barrier((smp, lts))
         (total, smp), _ = jax.lax.scan(one_light, (total, smp), lts, unroll=True)
         return (total, smp), None
 
-    k = max(1, min(_LIGHTS_PER_PASS, light.count))
-    zero = jnp.zeros(shape, samples.normal[0].dtype)
+    k = _LIGHTS_PER_PASS
     full = (light.count // k) * k
     carry = (zero, samples)
     if full:

@@ -632,7 +632,10 @@ def test_program_size_does_not_grow_with_light_count(small_gbuffer):
         assert sc.lights[0].count == n
         return len(all_eqns(_jaxpr(sc, small_gbuffer)))
 
-    assert n_eqns(1) == n_eqns(64)
+    # one pass (N <= 4), whole passes, whole passes plus a remainder: three bounded programs
+    assert n_eqns(1) == n_eqns(4)
+    assert n_eqns(8) == n_eqns(64)
+    assert n_eqns(5) == n_eqns(65)
 
 
 def test_jaxpr_walker_recurses():
