@@ -72,6 +72,9 @@ def make_solver(solver: str | Any, rtol: float, atol: float, *, learning_rate: f
             f"solver: expected one of {SOLVERS} or an optimistix solver, got "
             f"{type(solver).__name__}")
     normal = lx.Normal(lx.Cholesky())
+    # As arrays, the tolerances are traced leaves of the solver: a new value reuses the compiled
+    # solve (Python floats would be static, one compilation per value).
+    rtol, atol = jnp.asarray(rtol), jnp.asarray(atol)
     if solver == "lm":
         return optx.LevenbergMarquardt(rtol, atol, linear_solver=normal)
     if solver == "gn":

@@ -75,6 +75,23 @@ def _fit_from_perturbed(truth, free, seed=0, **kw):
     return fitting.fit(start, fitting.Observation(gb, target), free, **kw)
 
 
+@pytest.mark.parametrize("solver", ["lm", "bfgs"])
+def test_new_tolerance_reuses_the_compiled_solve(x64, solver, caplog):
+    """rtol/atol are traced: refitting at another tolerance compiles nothing new."""
+    truth = dl.scenes.demo_scene()
+    free = lambda s: (s.material.kd, s.material.ks)  # noqa: E731
+    gb = dl.scenes.sphere_on_plane(8, 8)
+    obs = fitting.Observation(gb, dl.shade(truth, gb))
+    start = _perturbed(truth, free, 0)
+    fitting.fit(start, obs, free, solver=solver, rtol=1e-4, atol=1e-4)
+    caplog.clear()
+    with jax.log_compiles(True), caplog.at_level("WARNING"):
+        res = fitting.fit(start, obs, free, solver=solver, rtol=3e-7, atol=3e-7)
+    compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    assert not compiled, compiled
+    assert int(res.steps) > 0
+
+
 # ---------------------------------------------------------------------------------------------
 # recovery (issue 3: each to 1e-6 relative with LM from >= 20 % off, float64)
 # ---------------------------------------------------------------------------------------------
