@@ -45,3 +45,17 @@ def test_shading_benchmark_quick(tmp_path):
     # the markdown table has one row per implementation plus the floor
     assert "| `dl.shade` |" in table and "| plain NumPy |" in table
     assert "memory-traffic floor" in table and machine["cpu_model"] in table
+
+
+def test_hand_vjp_probe_quick(tmp_path):
+    """benchmarks/hand_vjp.py: the hand-derived backward agrees with jax.grad of dl.shade."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, str(SCRIPT.with_name("hand_vjp.py")), "--quick",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600,
+                          env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads((tmp_path / "hand_vjp.json").read_text())
+    errors = result["gradient_rel_err"]
+    assert len(errors) == 9 and all(v < 1e-3 for v in errors.values()), errors
+    for key in ("hand_backward", "dl_value_and_grad"):
+        assert result[key]["median_ms"] > 0 and result[key]["kernels"] > 0

@@ -1,0 +1,165 @@
+"""Does a hand-derived VJP make the shading gradient faster on XLA CPU? A measured probe.
+
+    .venv/bin/python benchmarks/hand_vjp.py            # 1024 x 1024, 4 lights (about 30 s)
+    .venv/bin/python benchmarks/hand_vjp.py --quick    # 64 x 64 (a test)
+
+The workload of ``benchmarks/shading.py`` (point lights, attenuation, Blinn-Phong, per-pixel
+maps, float32). The backward pass of ``sum(w * I)`` with respect to every light and material
+parameter is written out by hand, on component planes, in plain ``jax.numpy``: per light
+
+    A_c   = Ia_c ka_c + Id_c kd_c lam + Is_c ks_c spec,      I_c += att A_c
+    g_att = sum_c w_c A_c,  g_lam = att sum_c w_c Id_c kd_c,  g_spec = att sum_c w_c Is_c ks_c
+    g_q   = -g_att / q^2 where 1/q < 1,   q = c1 + c2 d + c3 d^2
+    g_L   = [N.L > 0] g_lam N + g_H,      g_H = g_(N.H) (N - (N.H) H) / |L + V|
+    g_p   = (g_L - L (L . g_L)) / d + g_q (c2 + 2 c3 d) L
+
+and the map cotangents ``w att Ia``, ``w att Id lam``, ``w att Is spec``,
+``g_spec spec log(N.H)`` summed over the lights. It is timed against ``jax.value_and_grad`` of
+``dl.shade`` (a custom JVP, transposed by JAX), the two gradients are compared, and the number
+of kernels (fusions) XLA made of each is printed. Nothing here is used by the library: the
+measurement is why (README, "Performance").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import shading  # noqa: E402
+
+TINY = float(np.finfo(np.float32).tiny)
+
+
+def _unit(v):
+    sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    inv = jax.lax.rsqrt(sq)
+    return [c * inv for c in v], sq * inv, inv
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def hand_backward(maps, lights, ambient_global, w):
+    """Cotangents of ``sum(w * I)``: maps ``(ka, kd, ks, shininess, emissive)`` and per-light
+    sums ``(N, 15)``: position (3), attenuation (3), ambient (3), diffuse (3), specular (3)."""
+    n, pos, kd, ka, ks, ns = maps
+    ns = ns[0]
+    nh, _, _ = _unit(n)
+    view, _, _ = _unit([-c for c in pos])
+
+    def one(carry, light):
+        g_ka, g_kd, g_ks, g_ns = carry
+        p, ia, id_, is_, c = light
+        to_light, d, inv_d = _unit([p[i] - pos[i] for i in range(3)])
+        ndl = _dot(nh, to_light)
+        lam = jnp.maximum(ndl, 0)
+        half, _, inv_h = _unit([to_light[i] + view[i] for i in range(3)])
+        ndh = _dot(nh, half)
+        cos = jnp.clip(ndh, 0, 1)
+        ok = (ndl > 0) & (cos > TINY)
+        log_c = jnp.log(jnp.where(ok, cos, 1))
+        spec = jnp.where(ok, jnp.exp(ns * log_c), 0)
+        inv_q = 1 / (c[0] + c[1] * d + c[2] * d * d)
+        att = jnp.minimum(inv_q, 1)
+        col = lambda v: v[:, None, None]  # noqa: E731
+        a = col(ia) * ka + col(id_) * kd * lam + col(is_) * ks * spec
+        wa = w * att
+        g_q = jnp.where(inv_q < 1, -jnp.sum(w * a, 0) * inv_q * inv_q, 0)
+        g_lam = jnp.sum(wa * col(id_) * kd, 0)
+        g_spec = jnp.sum(wa * col(is_) * ks, 0)
+        g_cos = jnp.where(ok, g_spec * spec * ns / jnp.where(ok, cos, 1), 0)
+        g_ndh = jnp.where((ndh > 0) & (ndh < 1), g_cos, 0)
+        g_half = [g_ndh * (nh[i] - ndh * half[i]) * inv_h for i in range(3)]
+        g_ndl = jnp.where(ndl > 0, g_lam, 0)
+        g_l = [g_ndl * nh[i] + g_half[i] for i in range(3)]
+        l_g = _dot(to_light, g_l)
+        g_d = g_q * (c[1] + 2 * c[2] * d)
+        g_p = [(g_l[i] - to_light[i] * l_g) * inv_d + g_d * to_light[i] for i in range(3)]
+        per_pixel = (g_p + [g_q, g_q * d, g_q * d * d] + [wa[i] * ka[i] for i in range(3)]
+                     + [wa[i] * kd[i] * lam for i in range(3)]
+                     + [wa[i] * ks[i] * spec for i in range(3)])
+        sums = jnp.stack([jnp.sum(x) for x in per_pixel])
+        carry = (g_ka + wa * col(ia), g_kd + wa * col(id_) * lam, g_ks + wa * col(is_) * spec,
+                 g_ns + g_spec * spec * log_c)
+        return carry, sums
+
+    zero = jnp.zeros_like(w)
+    (g_ka, g_kd, g_ks, g_ns), sums = jax.lax.scan(
+        one, (w * ambient_global[:, None, None], zero, zero, jnp.zeros_like(ns)), lights)
+    return (g_ka, g_kd, g_ks, g_ns, w), sums, jnp.sum(w * ka, (1, 2))
+
+
+def n_kernels(exe) -> int:
+    """Fusion instructions in the optimised module (the loop bodies' included)."""
+    return len(re.findall(r" fusion\(", exe.as_text()))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", type=Path, default=None, help="write hand_vjp.json here")
+    a = ap.parse_args(argv)
+    size, n_lights, reps = (64, 2, 3) if a.quick else (1024, 4, 7)
+    x = shading.make_inputs(size, size, n_lights)
+    planar = lambda k: jnp.asarray(np.moveaxis(x[k], -1, 0))  # noqa: E731
+    maps = tuple(planar(k) for k in ("normal", "position", "albedo", "ka", "ks", "shininess"))
+    lights = tuple(jnp.asarray(x[k]) for k in ("light_position", "ambient", "diffuse",
+                                                "specular", "attenuation"))
+    w_hw3 = np.random.default_rng(1).uniform(0, 1, (size, size, 3)).astype(np.float32)
+    w = jnp.asarray(np.moveaxis(w_hw3, -1, 0))
+
+    hand, hand_compile = shading.compiled(jax.jit(hand_backward),
+                                          (maps, lights, jnp.asarray(x["global_ambient"]), w))
+    args = (maps, lights, jnp.asarray(x["global_ambient"]), w)
+    hand_ms = shading.summary(shading.run_times(lambda: hand(*args), reps))
+    _, dl_vg = shading.dl_functions()
+    _, dl_args = shading.dl_args(x, jnp.asarray(w_hw3))
+    ours, ours_compile = shading.compiled(dl_vg, dl_args)
+    ours_ms = shading.summary(shading.run_times(lambda: ours(*dl_args), reps))
+
+    (g_ka, g_kd, g_ks, g_ns, _), sums, _ = hand(*args)
+    named = shading.dl_grads_by_name(ours(*dl_args)[1])
+    to_hw = lambda v: np.moveaxis(np.asarray(v), 0, -1)  # noqa: E731
+    sums = np.asarray(sums)
+    errors = {
+        "light_position": shading.rel_err(sums[:, 0:3], named["light_position"]),
+        "attenuation": shading.rel_err(sums[:, 3:6], named["attenuation"]),
+        "ambient": shading.rel_err(sums[:, 6:9], named["ambient"]),
+        "diffuse": shading.rel_err(sums[:, 9:12], named["diffuse"]),
+        "specular": shading.rel_err(sums[:, 12:15], named["specular"]),
+        "ka": shading.rel_err(to_hw(g_ka), named["ka"]),
+        "albedo": shading.rel_err(to_hw(g_kd), named["albedo"]),
+        "ks": shading.rel_err(to_hw(g_ks), named["ks"]),
+        "shininess": shading.rel_err(to_hw(g_ns[None]), named["shininess"]),
+    }
+    result = {
+        "size": size, "lights": n_lights, "load_average": os.getloadavg()[0],
+        "hand_backward": {**hand_ms, "compile_s": hand_compile, "kernels": n_kernels(hand)},
+        "dl_value_and_grad": {**ours_ms, "compile_s": ours_compile, "kernels": n_kernels(ours)},
+        "gradient_rel_err": errors,
+    }
+    print(json.dumps(result, indent=1))
+    if a.out is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+        (a.out / "hand_vjp.json").write_text(json.dumps(result, indent=1) + "\n")
+    bad = {k: v for k, v in errors.items() if not v < 1e-3}
+    if bad:
+        print(f"DISAGREEMENT: {bad}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
