@@ -134,9 +134,11 @@ class Observation(eqx.Module):
         gb = self.gbuffer
 
         def take(x):
+            # On the host, and device_put rather than jnp.asarray: in jax 0.10 both an eager
+            # gather and jnp.asarray of a NumPy array compile a program for each new shape.
             if x is None:
                 return None
-            return jnp.asarray(x).reshape((-1,) + x.shape[gb.normal.ndim - 1:])[keep]
+            return jax.device_put(np.asarray(x).reshape((-1,) + x.shape[gb.normal.ndim - 1:])[keep])
 
         compact = dl.GBuffer(normal=take(gb.normal), position=take(gb.position),
                              albedo=take(gb.albedo), mask=take(gb.mask))
