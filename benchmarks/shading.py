@@ -312,6 +312,23 @@ def child_times(height: int, width: int, n_lights: int, reps: int) -> dict:
             "forward_backward": measure(fb, fb_args, max(3, reps // 2))[1]}
 
 
+def child_sweep(height: int, width: int, n_lights: int, reps: int) -> dict:
+    """In a child process (a fresh heap, like a user's): compile times and forward time for
+    ``n_lights`` lights."""
+    sweep_weight = jnp.ones((height, width, 3), jnp.float32)
+    xn = make_inputs(height, width, n_lights, seed=2)
+    f_args, fb_args = dl_args(xn, sweep_weight)
+    df, dfb = dl_functions()
+    exe, c_fwd = compiled(df, f_args)
+    fwd_run = summary(run_times(lambda: exe(*f_args), reps))
+    _, c_fb = compiled(dfb, fb_args)
+    nf, _ = naive_functions()
+    _, c_naive = compiled(nf, naive_args(xn, sweep_weight)[0])
+    return {"lights": n_lights, "height": height, "width": width,
+            "dl_compile_forward_s": c_fwd, "dl_compile_forward_backward_s": c_fb,
+            "naive_compile_forward_s": c_naive, "dl_forward": fwd_run}
+
+
 def run_child(args: list[str], env_extra: dict | None = None, timeout: float = 300) -> dict:
     env = dict(os.environ, **(env_extra or {}))
     proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args],
@@ -336,6 +353,8 @@ def main(argv=None) -> int:
         kind, *rest = a.child
         if kind == "rss":
             result = child_rss(rest[0], *map(int, rest[1:4]))
+        elif kind == "sweep":
+            result = child_sweep(*map(int, rest[:4]))
         else:
             result = child_times(*map(int, rest[:4]))
         print(json.dumps(result))
@@ -401,25 +420,17 @@ def main(argv=None) -> int:
     print(json.dumps({"implementations": impl, "ratios": results["ratios"]}, indent=1),
           flush=True)
 
-    # 2. compile time against the number of lights -------------------------------------------
+    # 2. compile time against the number of lights (each count in a fresh child process) -----
     sweep = []
-    sweep_weight = jnp.ones(sweep_size + (3,), jnp.float32)
     for n in light_counts:
-        xn = make_inputs(*sweep_size, n, seed=2)
-        f_args, fb_args = dl_args(xn, sweep_weight)
-        df, dfb = dl_functions()
-        exe, c_fwd = compiled(df, f_args)
-        fwd_run = summary(run_times(lambda exe=exe, f_args=f_args: exe(*f_args),
-                                    max(3, reps // 3)))
-        _, c_fb = compiled(dfb, fb_args)
-        nf, _ = naive_functions()
-        _, c_naive = compiled(nf, naive_args(xn, sweep_weight)[0])
-        sweep.append({"lights": n, "height": sweep_size[0], "width": sweep_size[1],
-                      "dl_compile_forward_s": c_fwd,
-                      "dl_compile_forward_backward_s": c_fb, "naive_compile_forward_s": c_naive,
-                      "dl_forward": fwd_run})
-        print(f"lights {n}: compile fwd {c_fwd:.2f} s, fwd+bwd {c_fb:.2f} s, "
-              f"forward {fwd_run['median_ms']:.1f} ms", flush=True)
+        entry = run_child(["--child", "sweep", str(sweep_size[0]), str(sweep_size[1]), str(n),
+                           str(max(5, reps))])
+        if "error" in entry:
+            raise RuntimeError(f"light sweep, {n} lights: {entry['error']}")
+        sweep.append(entry)
+        print(f"lights {n}: compile fwd {entry['dl_compile_forward_s']:.2f} s, fwd+bwd "
+              f"{entry['dl_compile_forward_backward_s']:.2f} s, "
+              f"forward {entry['dl_forward']['median_ms']:.1f} ms", flush=True)
     results["compile_vs_lights"] = sweep
 
     # 3. the cost of each effect --------------------------------------------------------------
@@ -518,8 +529,8 @@ def markdown(r: dict) -> str:
                   "XLA's fresh output and temporary buffers stop costing a page fault per "
                   "4 KiB).", ""]
     sw = r["compile_vs_lights"][0]
-    lines += [f"Compile time against the number of lights ({sw['height']} x {sw['width']}; the "
-              "light loop is traced once):", "",
+    lines += [f"Compile time against the number of lights ({sw['height']} x {sw['width']}, "
+              "each count in a fresh process; the light loop is traced once):", "",
               "| lights | dl.shade compile fwd (s) | dl.shade compile fwd+grad (s) "
               "| naive jit compile fwd (s) | dl.shade forward (ms) |", "|---|---|---|---|---|"]
     for s in r["compile_vs_lights"]:
