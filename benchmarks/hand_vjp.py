@@ -16,8 +16,9 @@ parameter is written out by hand, on component planes, in plain ``jax.numpy``: p
 and the map cotangents ``w att Ia``, ``w att Id lam``, ``w att Is spec``,
 ``g_spec spec log(N.H)`` summed over the lights. It is timed against ``jax.value_and_grad`` of
 ``dl.shade`` (a custom JVP, transposed by JAX), the two gradients are compared, and the number
-of kernels (fusions) XLA made of each is printed. Nothing here is used by the library: the
-measurement is why (README, "Performance").
+of kernels (fusions) XLA made of each is printed. ``fused_backward`` computes the same
+cotangents laid out like the forward pass (see its docstring). Nothing here is used by the
+library yet: the measurement is why (README, "Performance").
 """
 
 from __future__ import annotations
@@ -101,6 +102,96 @@ def hand_backward(maps, lights, ambient_global, w):
     return (g_ka, g_kd, g_ks, g_ns, w), sums, jnp.sum(w * ka, (1, 2))
 
 
+def _unit_w(v):
+    """``(v / |v|, |v|, 1 / |v|)`` with the rsqrt behind a ``where`` (its only user)."""
+    sq = _dot(v, v)
+    ok = sq > TINY
+    inv = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, sq, 1)), 0)
+    return [c * inv for c in v], sq * inv, inv
+
+
+def _light_geometry(domain, normal, pos, ns, p, c):
+    """One light's per-pixel quantities on ``domain`` (``(K, H, W)``: K output slots), every
+    expensive op wrapped in a ``where`` so that it has one user, as in ``difflight._fast``."""
+    b = lambda a: jnp.broadcast_to(a, domain)  # noqa: E731
+    nh, _, _ = _unit_w([b(x) for x in normal])
+    view, _, _ = _unit_w([-b(x) for x in pos])
+    to_light, d, inv_d = _unit_w([p[i] - b(pos[i]) for i in range(3)])
+    ndl = _dot(nh, to_light)
+    half, _, inv_h = _unit_w([to_light[i] + view[i] for i in range(3)])
+    ndh = _dot(nh, half)
+    cos = jnp.clip(ndh, 0, 1)
+    ok = (ndl > 0) & (cos > TINY)
+    nsb = b(ns)
+    spec = jnp.where(ok, jnp.exp(nsb * jnp.log(jnp.where(ok, cos, 1))), 0)
+    q = c[0] + c[1] * d + c[2] * d * d
+    inv_q = jnp.where(q > 0, 1 / jnp.where(q > 0, q, 1), 0)
+    return dict(nh=nh, l=to_light, d=d, inv_d=inv_d, ndl=ndl, lam=jnp.maximum(ndl, 0),
+                half=half, inv_h=inv_h, ndh=ndh, ok=ok, cos=cos, ns=nsb, spec=spec, inv_q=inv_q,
+                att=jnp.minimum(inv_q, 1))
+
+
+def fused_backward(maps, lights, ambient_global, w):
+    """The same cotangents as :func:`hand_backward`, laid out like the forward pass.
+
+    Per light (unrolled, scalar light parameters) two fusions: ``S`` on ``(4, H, W)`` =
+    ``att, att lam, att spec, att spec log(N.H)`` and ``T`` on ``(6, H, W)`` = the position
+    cotangent's three components and ``g_q, g_q d, g_q d^2``, each slot recomputing the light's
+    whole chain; the rest are contractions over the light axis (``einsum``). ``S + 0 * sum(S)``
+    is there only because XLA then keeps ``S`` in one fusion (measured; without it the
+    expensive ops became five separate kernels)."""
+    n, pos, kd, ka, ks, ns = maps
+    ns = ns[0]
+    lp, ia, id_, is_, c = lights
+    n_lights = lp.shape[0]
+    wka, wkd, wks = w * ka, w * kd, w * ks
+    dom4, dom6 = (4,) + ns.shape, (6,) + ns.shape
+    sel4 = jax.lax.broadcasted_iota(jnp.int32, dom4, 0)
+    sel6 = jax.lax.broadcasted_iota(jnp.int32, dom6, 0)
+    s_planes = []
+    for i in range(n_lights):
+        g = _light_geometry(dom4, n, pos, ns, lp[i], c[i])
+        third = g["ok"] & (sel4 == 3)
+        log_c = jnp.where(third, jnp.log(jnp.where(third, g["cos"], 1)), 0)
+        factor = jnp.where(sel4 == 0, 1, jnp.where(
+            sel4 == 1, g["lam"], g["spec"] * jnp.where(sel4 == 3, log_c, 1)))
+        s = g["att"] * factor
+        s_planes.append(s + 0.0 * jnp.sum(s))
+    s = jnp.stack(s_planes, 1)  # (4, N, H, W)
+    att, att_lam, att_spec, att_spec_log = s[0], s[1], s[2], s[3]
+    g_ka = w * (ambient_global[:, None, None] + jnp.einsum("nc,nhw->chw", ia, att))
+    g_kd = w * jnp.einsum("nc,nhw->chw", id_, att_lam)
+    g_ks = w * jnp.einsum("nc,nhw->chw", is_, att_spec)
+    u0 = jnp.einsum("nc,chw->nhw", ia, wka)
+    u1 = jnp.einsum("nc,chw->nhw", id_, wkd)
+    u2 = jnp.einsum("nc,chw->nhw", is_, wks)
+    g_ns = jnp.sum(u2 * att_spec_log, 0)
+    colours = [jnp.einsum("nhw,chw->nc", a, m)
+               for a, m in ((att, wka), (att_lam, wkd), (att_spec, wks))]
+    geometric = []
+    for i in range(n_lights):
+        g = _light_geometry(dom6, n, pos, ns, lp[i], c[i])
+        b = lambda a: jnp.broadcast_to(a, dom6)  # noqa: E731
+        g_att = b(u0[i]) + g["lam"] * b(u1[i]) + g["spec"] * b(u2[i])
+        g_q = jnp.where(g["inv_q"] < 1, -g_att * g["inv_q"] * g["inv_q"], 0)
+        g_lam, g_spec = g["att"] * b(u1[i]), g["att"] * b(u2[i])
+        g_cos = jnp.where(g["ok"], g_spec * g["spec"] * g["ns"] / jnp.where(g["ok"], g["cos"], 1),
+                          0)
+        g_ndh = jnp.where((g["ndh"] > 0) & (g["ndh"] < 1), g_cos, 0)
+        g_ndl = jnp.where(g["ndl"] > 0, g_lam, 0)
+        g_l = [g_ndl * g["nh"][k] + g_ndh * (g["nh"][k] - g["ndh"] * g["half"][k]) * g["inv_h"]
+               for k in range(3)]
+        l_g = _dot(g["l"], g_l)
+        pick = lambda v: jnp.where(sel6 == 0, v[0], jnp.where(sel6 == 1, v[1], v[2]))  # noqa: E731
+        g_d = g_q * (c[i, 1] + 2 * c[i, 2] * g["d"])
+        g_p = (pick(g_l) - pick(g["l"]) * l_g) * g["inv_d"] + g_d * pick(g["l"])
+        d = g["d"]
+        t = jnp.where(sel6 < 3, g_p, g_q * jnp.where(sel6 == 3, 1, jnp.where(sel6 == 4, d, d * d)))
+        geometric.append(jnp.sum(t, axis=(1, 2)))
+    sums = jnp.concatenate([jnp.stack(geometric)] + colours, axis=1)  # (N, 15)
+    return (g_ka, g_kd, g_ks, g_ns, w), sums, jnp.sum(wka, (1, 2))
+
+
 def n_kernels(exe) -> int:
     """Fusion instructions in the optimised module (the loop bodies' included)."""
     return len(re.findall(r" fusion\(", exe.as_text()))
@@ -120,41 +211,40 @@ def main(argv=None) -> int:
     w_hw3 = np.random.default_rng(1).uniform(0, 1, (size, size, 3)).astype(np.float32)
     w = jnp.asarray(np.moveaxis(w_hw3, -1, 0))
 
-    hand, hand_compile = shading.compiled(jax.jit(hand_backward),
-                                          (maps, lights, jnp.asarray(x["global_ambient"]), w))
     args = (maps, lights, jnp.asarray(x["global_ambient"]), w)
-    hand_ms = shading.summary(shading.run_times(lambda: hand(*args), reps))
     _, dl_vg = shading.dl_functions()
     _, dl_args = shading.dl_args(x, jnp.asarray(w_hw3))
     ours, ours_compile = shading.compiled(dl_vg, dl_args)
     ours_ms = shading.summary(shading.run_times(lambda: ours(*dl_args), reps))
-
-    (g_ka, g_kd, g_ks, g_ns, _), sums, _ = hand(*args)
     named = shading.dl_grads_by_name(ours(*dl_args)[1])
     to_hw = lambda v: np.moveaxis(np.asarray(v), 0, -1)  # noqa: E731
-    sums = np.asarray(sums)
-    errors = {
-        "light_position": shading.rel_err(sums[:, 0:3], named["light_position"]),
-        "attenuation": shading.rel_err(sums[:, 3:6], named["attenuation"]),
-        "ambient": shading.rel_err(sums[:, 6:9], named["ambient"]),
-        "diffuse": shading.rel_err(sums[:, 9:12], named["diffuse"]),
-        "specular": shading.rel_err(sums[:, 12:15], named["specular"]),
-        "ka": shading.rel_err(to_hw(g_ka), named["ka"]),
-        "albedo": shading.rel_err(to_hw(g_kd), named["albedo"]),
-        "ks": shading.rel_err(to_hw(g_ks), named["ks"]),
-        "shininess": shading.rel_err(to_hw(g_ns[None]), named["shininess"]),
-    }
-    result = {
-        "size": size, "lights": n_lights, "load_average": os.getloadavg()[0],
-        "hand_backward": {**hand_ms, "compile_s": hand_compile, "kernels": n_kernels(hand)},
-        "dl_value_and_grad": {**ours_ms, "compile_s": ours_compile, "kernels": n_kernels(ours)},
-        "gradient_rel_err": errors,
-    }
+    result = {"size": size, "lights": n_lights, "load_average": os.getloadavg()[0],
+              "dl_value_and_grad": {**ours_ms, "compile_s": ours_compile,
+                                    "kernels": n_kernels(ours)}}
+    for name, fn in (("hand_backward", hand_backward), ("fused_backward", fused_backward)):
+        exe, seconds = shading.compiled(jax.jit(fn), args)
+        times = shading.summary(shading.run_times(lambda exe=exe: exe(*args), reps))
+        (g_ka, g_kd, g_ks, g_ns, _), sums, _ = exe(*args)
+        sums = np.asarray(sums)
+        errors = {
+            "light_position": shading.rel_err(sums[:, 0:3], named["light_position"]),
+            "attenuation": shading.rel_err(sums[:, 3:6], named["attenuation"]),
+            "ambient": shading.rel_err(sums[:, 6:9], named["ambient"]),
+            "diffuse": shading.rel_err(sums[:, 9:12], named["diffuse"]),
+            "specular": shading.rel_err(sums[:, 12:15], named["specular"]),
+            "ka": shading.rel_err(to_hw(g_ka), named["ka"]),
+            "albedo": shading.rel_err(to_hw(g_kd), named["albedo"]),
+            "ks": shading.rel_err(to_hw(g_ks), named["ks"]),
+            "shininess": shading.rel_err(to_hw(g_ns[None]), named["shininess"]),
+        }
+        result[name] = {**times, "compile_s": seconds, "kernels": n_kernels(exe),
+                        "gradient_rel_err": errors}
     print(json.dumps(result, indent=1))
     if a.out is not None:
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "hand_vjp.json").write_text(json.dumps(result, indent=1) + "\n")
-    bad = {k: v for k, v in errors.items() if not v < 1e-3}
+    bad = {f"{name}.{k}": v for name in ("hand_backward", "fused_backward")
+           for k, v in result[name]["gradient_rel_err"].items() if not v < 1e-3}
     if bad:
         print(f"DISAGREEMENT: {bad}", file=sys.stderr)
         return 1
