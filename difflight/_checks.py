@@ -23,8 +23,13 @@ def as_float(x: Any, name: str) -> jax.Array:
     """Convert to a floating JAX array; integers and Python numbers get the default float dtype."""
     if x is None:
         raise TypeError(f"{name}: expected an array or number, got None")
-    if isinstance(x, jax.Array | np.ndarray) and jnp.issubdtype(x.dtype, jnp.floating):
-        return jnp.asarray(x)
+    # NumPy data goes through ``jax.device_put``: the same dtype and weak type as
+    # ``jnp.asarray``, but in jax 0.10 ``jnp.asarray`` compiles a small program for every new
+    # shape of NumPy input (10-30 ms each), ``device_put`` none.
+    if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
+        return x
+    if isinstance(x, np.ndarray) and np.issubdtype(x.dtype, np.floating):
+        return jax.device_put(x)
     try:
         arr = np.asarray(x)
     except Exception as e:  # pragma: no cover - exotic inputs
@@ -34,8 +39,8 @@ def as_float(x: Any, name: str) -> jax.Array:
     ):
         raise TypeError(f"{name}: expected numbers, got an array of dtype {arr.dtype}")
     if np.issubdtype(arr.dtype, np.floating):
-        return jnp.asarray(arr)
-    return jnp.asarray(arr, dtype=jnp.result_type(float))
+        return jax.device_put(arr)
+    return jax.device_put(arr.astype(jnp.result_type(float)))
 
 
 def check_finite(x: jax.Array, name: str) -> None:

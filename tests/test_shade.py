@@ -774,3 +774,15 @@ def test_x64_fixture_restores():
     with enable_x64(not before):
         assert jnp.zeros(1).dtype == (jnp.float64 if not before else jnp.float32)
     assert bool(jax.config.read("jax_enable_x64")) == before
+
+
+def test_gbuffer_from_numpy_compiles_nothing(caplog):
+    """NumPy G-buffers reach JAX through device_put: no program is compiled per new shape (in
+    jax 0.10 jnp.asarray of a NumPy array compiles one), and the dtype is the default float."""
+    shape = (13, 29, 3)  # a shape no other test uses
+    normal = np.random.default_rng(0).normal(size=shape)
+    with jax.log_compiles(True), caplog.at_level("WARNING"):
+        gb = dl.GBuffer(normal, normal + 1.0, albedo=np.full(shape, 0.5, np.float32))
+    compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    assert not compiled, compiled
+    assert gb.normal.dtype == jnp.result_type(float) and gb.albedo.dtype == np.float32
