@@ -658,6 +658,28 @@ def _init_state(problem: _Problem, tm: Array, tg: Array, opts: _Options,
     )
 
 
+def _data_blocks(problem: _Problem, st) -> tuple[Array, Array, Array]:
+    """Per-pixel ``A_p = J_p^T J_p`` (K, K, H, W), gradient ``J_p^T r_p`` (K, H, W) and the
+    separable diagonal the prior adds (K, H, W), with the prior's gradient included."""
+    a = block_gram(st.jm, st.jm)
+    grad = block_tdot(st.jm, st.r)
+    diag_extra = jnp.zeros_like(grad)  # separable part added to the blocks' diagonal (prior)
+    if problem.has_prior:
+        wp = problem.prior_wm[:, None, None]
+        diag_extra = diag_extra + wp
+        grad = grad + wp * (st.tm - problem.prior_m)
+    return a, grad, diag_extra
+
+
+def _marquardt_scale(problem: _Problem, d_scale: Array) -> Array:
+    """``D^-1/2`` of the Marquardt scaling ``D = d_scale`` (K, H, W), each channel's entries
+    floored at ``eps`` times that channel's largest one in the mask."""
+    dt = d_scale.dtype
+    tau = jnp.finfo(dt).eps * jnp.maximum(
+        jnp.max(jnp.where(problem.valid, d_scale, 0), axis=(1, 2)), jnp.finfo(dt).tiny)
+    return jax.lax.rsqrt(jnp.maximum(d_scale, tau[:, None, None]))
+
+
 def _solve_step(problem: _Problem, st: _State, opts: _Options, lam_g: Array | None = None):
     """The damped Gauss-Newton step (dm (K, H, W), dg (G,)) and its predicted cost decrease.
 
@@ -674,13 +696,7 @@ def _solve_step(problem: _Problem, st: _State, opts: _Options, lam_g: Array | No
     dt = st.tm.dtype
     eps = jnp.finfo(dt).eps
     theta = st.tm
-    a = block_gram(st.jm, st.jm)
-    grad = block_tdot(st.jm, st.r)
-    diag_extra = jnp.zeros_like(grad)  # separable part added to the blocks' diagonal (prior)
-    if problem.has_prior:
-        wp = problem.prior_wm[:, None, None]
-        diag_extra = diag_extra + wp
-        grad = grad + wp * (theta - problem.prior_m)
+    a, grad, diag_extra = _data_blocks(problem, st)
     smooth = problem.smooth_kind is not None
     if smooth:
         _, (ox, oy) = _smooth_cost_and_weights(problem, theta)
@@ -690,10 +706,7 @@ def _solve_step(problem: _Problem, st: _State, opts: _Options, lam_g: Array | No
     else:
         diag_smooth = jnp.zeros_like(grad)
     diag_a = jnp.stack([a[i, i] for i in range(k)]) + diag_extra
-    d_scale = diag_a + diag_smooth  # Marquardt scaling D
-    tau = eps * jnp.maximum(jnp.max(jnp.where(problem.valid, d_scale, 0), axis=(1, 2)),
-                            jnp.finfo(dt).tiny)
-    s = jax.lax.rsqrt(jnp.maximum(d_scale, tau[:, None, None]))
+    s = _marquardt_scale(problem, diag_a + diag_smooth)
     eye = jnp.eye(k, dtype=dt)[:, :, None, None]
     a_hat = (s[:, None] * s[None, :]) * a + eye * (diag_extra * s**2 + st.lam)[None]
     rhs_m = -s * grad
@@ -791,17 +804,8 @@ def _reduced_step(problem: _Problem, st: _State, w: Array, lam_g: Array, opts: _
     dt = st.tm.dtype
     eps = jnp.finfo(dt).eps
     theta = st.tm
-    a = block_gram(st.jm, st.jm)
-    grad = block_tdot(st.jm, st.r)
-    diag_extra = jnp.zeros_like(grad)
-    if problem.has_prior:
-        wp = problem.prior_wm[:, None, None]
-        diag_extra = diag_extra + wp
-        grad = grad + wp * (theta - problem.prior_m)
-    d_scale = jnp.stack([a[i, i] for i in range(k)]) + diag_extra
-    tau = eps * jnp.maximum(jnp.max(jnp.where(problem.valid, d_scale, 0), axis=(1, 2)),
-                            jnp.finfo(dt).tiny)
-    s = jax.lax.rsqrt(jnp.maximum(d_scale, tau[:, None, None]))
+    a, grad, diag_extra = _data_blocks(problem, st)
+    s = _marquardt_scale(problem, jnp.stack([a[i, i] for i in range(k)]) + diag_extra)
     eye = jnp.eye(k, dtype=dt)[:, :, None, None]
     lam_p = 10 * jnp.sqrt(eps)
     factor = cholesky((s[:, None] * s[None, :]) * a + eye * (diag_extra * s**2 + lam_p)[None])
