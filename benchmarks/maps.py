@@ -166,6 +166,27 @@ def _unconstrained(kind, x):
 TRANSFORMS = (jax.nn.sigmoid, jax.nn.softplus, lambda u: 1 + jax.nn.softplus(u))
 
 
+def _unconstrained_problem(prob, start=None):
+    """What the Adam and optimistix baselines share: ``(u0, physical, residuals)``; ``u0``
+    the start's maps in the unconstrained parameters, ``physical`` the map back (sigmoid /
+    softplus / 1 + softplus), ``residuals(u)`` the masked ``render_images - targets``
+    (N, H, W, 3)."""
+    scene, gbuffer = (prob.initial if start is None else start), prob.gbuffer
+    targets, valid = jnp.asarray(prob.targets), jnp.asarray(gbuffer.mask)
+    kinds = ("unit", "positive", "shininess")
+    u0 = tuple(jnp.asarray(_unconstrained(k, x), jnp.float32) for k, x in zip(
+        kinds, FREE(scene), strict=True))
+
+    def physical(u):
+        return tuple(f(x) for f, x in zip(TRANSFORMS, u, strict=True))
+
+    def residuals(u):
+        s = eqx.tree_at(FREE, scene, physical(u))
+        return jnp.where(valid[None, ..., None], render_images(s, gbuffer) - targets, 0)
+
+    return u0, physical, residuals
+
+
 def grid_start(prob):
     """fit_maps' initialisation alone (the per-pixel variable-projection search)."""
     free = FREE
@@ -180,22 +201,11 @@ def grid_start(prob):
 def bench_adam(prob, truth, constrained, budget_s, sweep, sweep_steps, chunk, start=None,
                label="adam"):
     """optax Adam on sigmoid/softplus parameters; returns (row, sweep table)."""
-    scene, gbuffer = (prob.initial if start is None else start), prob.gbuffer
-    targets = jnp.asarray(prob.targets)
-    valid = np.asarray(gbuffer.mask)
-    kinds = ("unit", "positive", "shininess")
-    u0 = tuple(jnp.asarray(_unconstrained(k, x), jnp.float32) for k, x in zip(
-        kinds, FREE(scene), strict=True))
-    transforms = TRANSFORMS
-    n_res = float(np.sum(valid) * targets.shape[0] * 3)
-
-    def physical(u):
-        return tuple(f(x) for f, x in zip(transforms, u, strict=True))
+    u0, physical, residuals = _unconstrained_problem(prob, start)
+    n_res = float(np.sum(np.asarray(prob.gbuffer.mask)) * np.shape(prob.targets)[0] * 3)
 
     def loss(u):
-        s = eqx.tree_at(FREE, scene, physical(u))
-        r = jnp.where(valid[None, ..., None], render_images(s, gbuffer) - targets, 0)
-        return jnp.sum(r**2) / n_res
+        return jnp.sum(residuals(u) ** 2) / n_res
 
     def make(lr):
         opt = optax.adam(lr)
@@ -276,17 +286,10 @@ def bench_optx(prob, truth, constrained, budget_s, linear="lsmr", cg_steps=20, c
     the trust-region state carried across calls) so it can be stopped on the same wall-time
     budget as Adam; every LM step (accepted or not) counts as an iteration. Returns the row.
     """
-    scene, gbuffer = (prob.initial if start is None else start), prob.gbuffer
-    targets = jnp.asarray(prob.targets)
-    valid = jnp.asarray(gbuffer.mask)
-    kinds = ("unit", "positive", "shininess")
-    u0 = tuple(jnp.asarray(_unconstrained(k, x), jnp.float32) for k, x in zip(
-        kinds, FREE(scene), strict=True))
-    physical = lambda u: tuple(f(x) for f, x in zip(TRANSFORMS, u, strict=True))  # noqa: E731
+    u0, physical, residuals = _unconstrained_problem(prob, start)
 
     def fn(u, args):
-        s = eqx.tree_at(FREE, scene, physical(u))
-        return jnp.where(valid[None, ..., None], render_images(s, gbuffer) - targets, 0), None
+        return residuals(u), None
 
     solver = optx_solver(linear, cg_steps)
     tags = frozenset()
