@@ -196,32 +196,46 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
     contribution = jax.checkpoint(contribution, prevent_cse=False)
 
     def one_light(carry, lt):
+        # The running sum is channel-last, (*b, 3): the pixel loop XLA emits then runs over
+        # the channels innermost, and LLVM computes what the three channels share (every
+        # per-pixel factor) once per pixel. Channel-first, each channel recomputes it and the
+        # two threads split the 3 channels 2:1 (measured 2.5x slower per pass).
         total, smp = carry
-        return (total + contribution(lt, smp), smp), None
+        return (total + to_total(contribution(lt, smp)), smp), None
 
-    zero = jnp.zeros(shape, samples.normal[0].dtype)
+    # Channel-last only for the forward pass (channels=3); the derivative formulation keeps
+    # the planar layout its cotangents are computed in.
+    last = channels == 3
+    to_total = (lambda t: jnp.moveaxis(t, 0, -1)) if last else (lambda t: t)
+    from_total = (lambda t: jnp.moveaxis(t, -1, 0)) if last else (lambda t: t)
+    zero = jnp.zeros(shape[1:] + shape[:1] if last else shape, samples.normal[0].dtype)
     if light.count <= _LIGHTS_PER_PASS:
         # One pass, no loop: nothing to hoist, and XLA fuses the input slicing in as well.
-        total, _ = jax.lax.scan(lambda t, lt: (t + contribution(lt, samples), None), zero, light,
-                                unroll=True)
-        return total
+        total, _ = jax.lax.scan(one_light, (zero, samples), light, unroll=True)[0]
+        return from_total(total)
 
-    def one_pass(carry, lts):
-        total, smp = carry
+    def one_pass(carry, _):
+        # This pass's lights ride in the carry, sliced by the previous iteration (sliced
+        # here, the dynamic slices would fuse into the pixel loop).
+        total, smp, lts, i = carry
         smp, lts = jax.lax.optimization_barrier((smp, lts))
         (total, smp), _ = jax.lax.scan(one_light, (total, smp), lts, unroll=True)
-        return (total, smp), None
+        nxt = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i + 1, keepdims=False), head)
+        return (total, smp, nxt, i + 1), None
 
     k = _LIGHTS_PER_PASS
     full = (light.count // k) * k
     carry = (zero, samples)
     if full:
-        head = jax.tree.map(lambda a: a[:full].reshape((full // k, k) + a.shape[1:]), light)
-        carry, _ = jax.lax.scan(one_pass, carry, head)
+        passes = full // k
+        head = jax.tree.map(lambda a: a[:full].reshape((passes, k) + a.shape[1:]), light)
+        first = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, 0, keepdims=False), head)
+        total, smp, _, _ = jax.lax.scan(one_pass, (zero, samples, first, 0), length=passes)[0]
+        carry = (total, smp)
     if full < light.count:
         tail = jax.tree.map(lambda a: a[full:], light)
         carry, _ = jax.lax.scan(one_light, carry, tail, unroll=True)
-    return carry[0]
+    return from_total(carry[0])
 
 
 def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels: int) -> Array:
