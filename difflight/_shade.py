@@ -22,6 +22,11 @@ How it is laid out for speed (every choice measured by benchmarks/shading.py, XL
 * Derivatives (``jvp``, ``grad``, ``linearize``) come from the same equation evaluated once per
   pixel on ``(1, *b)`` (a custom JVP): there the ``(3, *b)`` layout would triple every
   residual and cotangent, and the backward pass measured 2.5 times slower.
+* Forward and reverse mode differentiate that formulation differently (``_linear``): forward
+  mode on the whole image (one fused pass), reverse mode tile by tile (``_tiled_evaluate``):
+  the backward pass of a whole image is some 190 separate loops, each writing a plane to
+  memory; on tiles of ``_TILE`` samples those planes stay in cache (1.7 times faster at
+  1024 x 1024, and the peak memory of a gradient is bounded by the tile).
 * Lights of one module go through a ``lax.scan`` (the program does not grow with the light
   count), ``_LIGHTS_PER_PASS`` lights per iteration, with the per-light term checkpointed. The
   per-sample inputs enter each iteration through an ``optimization_barrier``: otherwise XLA
@@ -39,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import _fast, _terms
+from . import _fast, _linear, _terms
 from ._checks import as_float, is_concrete
 from ._gbuffer import GBuffer
 from ._lights import AbstractLight, _column
@@ -54,6 +59,12 @@ _BUFFERS = ("normal", "position", "albedo")
 # them into one pass over the pixels. One light per iteration re-reads every per-pixel input
 # and the running sum once per light. Compile time grows with this number, not with N.
 _LIGHTS_PER_PASS = 4
+
+# Samples per tile of the reverse-mode pass (``_tiled_evaluate``): a tile's intermediates stay
+# in a core's cache. 8k to 32k measured the same at 1024 x 1024; 64k was 1.4 times slower.
+_TILE = 16384
+
+_MATERIAL = ("ka", "kd", "ks", "shininess", "emissive")
 
 
 def _planar(x: Array, batch_ndim: int) -> Array:
@@ -263,6 +274,55 @@ def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels
     return jnp.where(valid, _terms.apply_fog(s, local, fog_color), fog_color)
 
 
+def _is_map(x: Array | None) -> bool:
+    """A per-sample material field ``(..., c)``; scalars and RGB triples are not."""
+    return x is not None and x.ndim >= 2
+
+
+def _tiled_evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> Array:
+    """``_evaluate(..., 1)``, ``_TILE`` samples at a time (a ``lax.map`` over tiles).
+
+    What reverse mode differentiates. Every per-sample array (G-buffer, ``valid``, material
+    maps) is flattened, padded with masked samples to whole tiles and cut into tiles; scalars
+    and RGB triples are shared by all tiles. Each tile is ``jax.checkpoint``-ed, so the
+    backward pass recomputes a tile's forward quantities from its inputs instead of saving
+    them: every intermediate of a tile's backward pass is a ``(_TILE,)`` plane that stays in
+    cache (on the whole image each was a round trip to memory), and the scan's transpose sums
+    the cotangents of the shared parameters tile by tile.
+    """
+    batch = gbuffer.shape
+    samples = int(np.prod(batch))
+    if samples <= _TILE:
+        return _evaluate(scene, gbuffer, eye, valid, 1)
+    tiles = -(-samples // _TILE)
+    pad = tiles * _TILE - samples
+
+    def cut(x: Array) -> Array:
+        trailing = x.shape[len(batch):] if x.ndim > len(batch) else x.shape[-1:]
+        flat = jnp.broadcast_to(x, batch + trailing).reshape((samples,) + trailing)
+        if pad:
+            flat = jnp.pad(flat, [(0, pad)] + [(0, 0)] * len(trailing))
+        return flat.reshape((tiles, _TILE) + trailing)
+
+    mat = scene.material
+    names = [n for n in _MATERIAL if _is_map(getattr(mat, n))]
+    buffers = [n for n in _BUFFERS if getattr(gbuffer, n) is not None]
+    xs = ([cut(getattr(mat, n)) for n in names], [cut(getattr(gbuffer, n)) for n in buffers],
+          cut(valid[..., None]))
+
+    @jax.checkpoint
+    def one_tile(x):
+        maps, bufs, ok = x
+        sc = eqx.tree_at(lambda s: [getattr(s.material, n) for n in names], scene, maps)
+        gb = eqx.tree_at(lambda g: [getattr(g, n) for n in buffers], gbuffer, bufs)
+        gb = eqx.tree_at(lambda g: g.mask, gb, None, is_leaf=lambda v: v is None)
+        return _evaluate(sc, gb, eye, ok[:, 0], 1)
+
+    out = jax.lax.map(one_tile, xs)  # (tiles, 3, _TILE)
+    out = jnp.moveaxis(out, 1, 0).reshape(3, tiles * _TILE)[:, :samples]
+    return out.reshape((3,) + batch)
+
+
 @eqx.filter_custom_jvp
 def _image(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> Array:
     """``_evaluate`` with the fast forward pass and the derivatives of the 1-channel one."""
@@ -271,8 +331,37 @@ def _image(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> Array:
 
 @_image.def_jvp
 def _image_jvp(primals, tangents):
-    return eqx.filter_jvp(
-        lambda *args: _evaluate(*args, 1), primals, tuple(tangents))
+    """Forward mode: the JVP of ``_evaluate(..., 1)`` on the whole image (one fused pass).
+    Reverse mode: its transpose is the VJP of the tiled formulation (``_tiled_evaluate``),
+    through ``_linear.linear``; JAX would otherwise transpose the whole-image JVP."""
+    primal_out = _evaluate(*primals, 3)
+    if not _linear.AVAILABLE:
+        _, tangent = eqx.filter_jvp(lambda *a: _evaluate(*a, 1), primals, tuple(tangents))
+        return primal_out, tangent
+    leaves, treedef = jax.tree.flatten(primals)
+    diff = [i for i, t in enumerate(treedef.flatten_up_to(tuple(tangents))) if t is not None]
+    if not diff:
+        return primal_out, jnp.zeros_like(primal_out)
+
+    def rebuild(res, values):
+        full = list(res)
+        for i, v in zip(diff, values, strict=True):
+            full[i] = v
+        return treedef.unflatten(full)
+
+    def jvp(res, lin):
+        tang = rebuild([None] * len(res), lin)
+        return eqx.filter_jvp(lambda *a: _evaluate(*a, 1), treedef.unflatten(list(res)),
+                              tuple(tang))[1]
+
+    def vjp(res, ct):
+        _, pullback = jax.vjp(lambda *d: _tiled_evaluate(*rebuild(res, d)),
+                              *[res[i] for i in diff])
+        return tuple(pullback(ct))
+
+    t_leaves = treedef.flatten_up_to(tuple(tangents))
+    tangent = _linear.linear(jvp, vjp, tuple(leaves), tuple(t_leaves[i] for i in diff))
+    return primal_out, tangent
 
 
 @eqx.filter_jit

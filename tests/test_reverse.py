@@ -1,0 +1,163 @@
+"""Reverse mode: gradients come from the tiled formulation, forward mode from the whole image.
+
+``shade``'s custom JVP hands JAX a linear map (``difflight._linear.linear``) whose forward is the
+JVP of the whole-image formulation and whose transpose is the VJP of the same formulation
+evaluated tile by tile (``_shade._tiled_evaluate``). Tested here, with tiles made small
+(``_TILE = 64``) so that small G-buffers cut into several tiles, the last one padded:
+
+* reverse-mode gradients agree with forward-mode directional derivatives, with central
+  finite differences (float64), and with the plain path JAX takes without ``_linear``;
+* the programs have the intended structure: a scan over the tiles in reverse mode, none in
+  forward mode;
+* ``vmap`` of ``grad``, ``jacrev`` against ``jacfwd`` (the batching rule of ``_linear``);
+* ``_linear`` itself: its transpose is the one given (a deliberately wrong one shows through),
+  also under ``vmap``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import reference as ref
+from conftest import all_eqns, to_dl
+from jax.flatten_util import ravel_pytree
+
+import difflight as dl
+from difflight import _linear, _shade
+
+TILE = 64
+
+pytestmark = pytest.mark.skipif(not _linear.AVAILABLE, reason="this JAX has no linear_call")
+
+
+@pytest.fixture
+def small_tiles(monkeypatch):
+    """Tiles of 64 samples; compiled programs from other tile sizes are dropped."""
+    jax.clear_caches()
+    monkeypatch.setattr(_shade, "_TILE", TILE)
+    yield
+    jax.clear_caches()
+
+
+CASES = {
+    # 9 x 13 = 117 samples: two tiles, the second padded with 11 masked samples
+    "image": dict(seed=31, shape=(9, 13), specular="blinn", fog=True, maps=True,
+                  attenuation="mixed", point=(2, 1), directional=(1,), spot=(2,)),
+    # 200 mesh vertices, four tiles; Phong, albedo in the G-buffer, lights in passes
+    "mesh": dict(seed=32, shape=(10, 20), flatten=True, specular="phong", fog=False, maps=False,
+                 kd_in_gbuffer=True, attenuation="on", point=(6,), directional=(1,), spot=(1,)),
+}
+
+
+def _problem(name):
+    case = dict(CASES[name])
+    seed, flatten = case.pop("seed"), case.pop("flatten", False)
+    scene, gbuffer = ref.random_case(seed, **case)
+    if flatten:  # a (V,) batch, like mesh vertices (the material here has no maps)
+        gbuffer = {k: None if v is None else np.reshape(v, (-1,) + np.shape(v)[2:])
+                   for k, v in gbuffer.items()}
+    s, g = to_dl(scene, gbuffer)
+    params, static = eqx.partition((s, g), eqx.is_inexact_array)
+    flat, unravel = ravel_pytree(params)
+    w = jnp.asarray(np.random.default_rng(seed).normal(size=gbuffer["position"].shape))
+
+    def loss(x):
+        s_, g_ = eqx.combine(unravel(x), static)
+        return jnp.sum(w * dl.shade(s_, g_))
+
+    return loss, flat, int(np.prod(gbuffer["position"].shape[:-1]))
+
+
+def _tile_scans(jaxpr, n_tiles):
+    """Scans over ``n_tiles`` iterations that read ``(n_tiles, TILE, ...)`` tiles."""
+    return [e for e in all_eqns(jaxpr) if e.primitive.name == "scan"
+            and e.params["length"] == n_tiles
+            and any(tuple(getattr(v.aval, "shape", ()))[:2] == (n_tiles, TILE)
+                    for v in e.invars)]
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_reverse_mode_agrees_with_forward_mode_and_finite_differences(x64, small_tiles, name):
+    loss, x, samples = _problem(name)
+    n_tiles = -(-samples // TILE)
+    assert n_tiles > 1 and samples % TILE  # several tiles, the last one padded
+    grad = jax.jit(jax.grad(loss))(x)
+    assert bool(jnp.all(jnp.isfinite(grad)))
+    assert _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), n_tiles), "no scan over the tiles"
+
+    rng = np.random.default_rng(5)
+    fwd = jax.jit(lambda x, d: jax.jvp(loss, (x,), (d,))[1])
+    for _ in range(4):
+        d = jnp.asarray(rng.normal(size=x.shape))
+        np.testing.assert_allclose(float(grad @ d), float(fwd(x, d)), rtol=1e-11, atol=1e-11)
+    d = jnp.asarray(rng.normal(size=x.shape))
+    h = 1e-6
+    fd = (float(loss(x + h * d)) - float(loss(x - h * d))) / (2 * h)
+    np.testing.assert_allclose(float(grad @ d), fd, rtol=1e-6, atol=1e-8)
+
+
+def test_forward_mode_does_not_tile(x64, small_tiles):
+    loss, x, samples = _problem("image")
+    n_tiles = -(-samples // TILE)
+    jvp_jaxpr = jax.make_jaxpr(lambda x, d: jax.jvp(loss, (x,), (d,)))(x, x)
+    assert not _tile_scans(jvp_jaxpr, n_tiles)
+    assert "linear_call" in {e.primitive.name for e in all_eqns(jvp_jaxpr)}
+
+
+def test_gradient_without_linear_call_is_the_same(x64, small_tiles, monkeypatch):
+    loss, x, _ = _problem("image")
+    tiled = jax.grad(loss)(x)
+    monkeypatch.setattr(_linear, "AVAILABLE", False)
+    jax.clear_caches()
+    plain_jaxpr = jax.make_jaxpr(jax.grad(loss))(x)
+    assert "linear_call" not in {e.primitive.name for e in all_eqns(plain_jaxpr)}
+    np.testing.assert_allclose(jax.grad(loss)(x), tiled, rtol=1e-11, atol=1e-12)
+
+
+def test_vmap_of_grad_and_jacrev(x64, small_tiles):
+    loss, x, _ = _problem("image")
+    xs = x[None] * jnp.asarray([[1.0], [0.97], [1.02]])
+    batched = jax.jit(jax.vmap(jax.grad(loss)))(xs)
+    for i in range(xs.shape[0]):
+        np.testing.assert_allclose(batched[i], jax.grad(loss)(xs[i]), rtol=1e-11, atol=1e-12)
+
+    case = dict(CASES["image"])
+    scene, gbuffer = ref.random_case(case.pop("seed"), **case)
+    s, g = to_dl(scene, gbuffer)
+
+    def image(position):
+        return dl.shade(eqx.tree_at(lambda sc: sc.lights[0].position, s, position), g)
+
+    p = s.lights[0].position
+    np.testing.assert_allclose(jax.jacrev(image)(p), jax.jacfwd(image)(p), rtol=1e-10,
+                               atol=1e-12)
+
+
+def _scaled(x, r):
+    return r * x
+
+
+def _wrong_transpose(r, ct):
+    return 2.0 * r * ct  # twice the true transpose: shows whether it is the one used
+
+
+def test_linear_uses_its_transpose_also_under_vmap():
+    r = jnp.asarray([1.0, 2.0, 3.0])
+
+    def f(x):
+        return jnp.sum(_linear.linear(lambda r, x: _scaled(x, r), _wrong_transpose, r, x))
+
+    x = jnp.asarray([0.5, -1.0, 2.0])
+    np.testing.assert_allclose(jax.grad(f)(x), 2.0 * r)  # the given transpose, not JAX's
+    np.testing.assert_allclose(jax.jvp(f, (x,), (jnp.ones(3),))[1], jnp.sum(r))  # the callee
+    xs = jnp.stack([x, 2 * x])
+    np.testing.assert_allclose(jax.vmap(jax.grad(f))(xs), jnp.stack([2.0 * r, 2.0 * r]))
+    np.testing.assert_allclose(jax.jacfwd(f)(x), r)
+    # a batched residual: each example transposed with its own
+    rs = jnp.stack([r, -r])
+    g = jax.vmap(lambda r, x: jax.grad(
+        lambda x: jnp.sum(_linear.linear(lambda r, x: _scaled(x, r), _wrong_transpose, r, x)))(x))
+    np.testing.assert_allclose(g(rs, xs), 2.0 * rs)
