@@ -15,10 +15,12 @@ parameter is written out by hand, on component planes, in plain ``jax.numpy``: p
 
 and the map cotangents ``w att Ia``, ``w att Id lam``, ``w att Is spec``,
 ``g_spec spec log(N.H)`` summed over the lights. It is timed against ``jax.value_and_grad`` of
-``dl.shade`` (a custom JVP, transposed by JAX), the two gradients are compared, and the number
-of kernels (fusions) XLA made of each is printed. ``fused_backward`` computes the same
-cotangents laid out like the forward pass (see its docstring). Nothing here is used by the
-library yet: the measurement is why (README, "Performance").
+``dl.shade`` (a custom JVP whose transpose is JAX's VJP of the tiled formulation), the
+gradients are compared, and the number of kernels (fusions) XLA made of each is printed.
+``fused_backward`` computes the same cotangents laid out like the forward pass (see its
+docstring), ``tiled_hand_backward`` runs ``hand_backward`` 16 rows at a time. Nothing here is
+used by the library: ``dl.shade``'s own reverse mode (tiled, differentiated by JAX) is faster
+than all three (README, "Performance").
 """
 
 from __future__ import annotations
@@ -192,6 +194,25 @@ def fused_backward(maps, lights, ambient_global, w):
     return (g_ka, g_kd, g_ks, g_ns, w), sums, jnp.sum(wka, (1, 2))
 
 
+def tiled_hand_backward(maps, lights, ambient_global, w, rows: int = 16):
+    """:func:`hand_backward` run ``rows`` image rows at a time (a ``lax.map`` over tiles), as
+    ``dl.shade``'s reverse mode tiles the samples: are tiles what pays, or hand derivation?"""
+    height = w.shape[1]
+    n = height // rows
+
+    def cut(a):  # (c, H, W) -> (tiles, c, rows, W)
+        return jnp.moveaxis(a.reshape(a.shape[0], n, rows, a.shape[2]), 1, 0)
+
+    def join(a):  # (tiles, [c,] rows, W) -> ([c,] H, W)
+        if a.ndim == 3:
+            return a.reshape(height, a.shape[2])
+        return jnp.moveaxis(a, 0, 1).reshape(a.shape[1], height, a.shape[3])
+
+    ct, sums, wka = jax.lax.map(lambda x: hand_backward(x[0], lights, ambient_global, x[1]),
+                                (tuple(cut(m) for m in maps), cut(w)))
+    return tuple(join(a) for a in ct), sums.sum(0), wka.sum(0)
+
+
 def n_kernels(exe) -> int:
     """Fusion instructions in the optimised module (the loop bodies' included)."""
     return len(re.findall(r" fusion\(", exe.as_text()))
@@ -221,7 +242,9 @@ def main(argv=None) -> int:
     result = {"size": size, "lights": n_lights, "load_average": os.getloadavg()[0],
               "dl_value_and_grad": {**ours_ms, "compile_s": ours_compile,
                                     "kernels": n_kernels(ours)}}
-    for name, fn in (("hand_backward", hand_backward), ("fused_backward", fused_backward)):
+    variants = (("hand_backward", hand_backward), ("tiled_hand_backward", tiled_hand_backward),
+                ("fused_backward", fused_backward))
+    for name, fn in variants:
         exe, seconds = shading.compiled(jax.jit(fn), args)
         times = shading.summary(shading.run_times(lambda exe=exe: exe(*args), reps))
         (g_ka, g_kd, g_ks, g_ns, _), sums, _ = exe(*args)
@@ -243,7 +266,7 @@ def main(argv=None) -> int:
     if a.out is not None:
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "hand_vjp.json").write_text(json.dumps(result, indent=1) + "\n")
-    bad = {f"{name}.{k}": v for name in ("hand_backward", "fused_backward")
+    bad = {f"{name}.{k}": v for name, _ in variants
            for k, v in result[name]["gradient_rel_err"].items() if not v < 1e-3}
     if bad:
         print(f"DISAGREEMENT: {bad}", file=sys.stderr)

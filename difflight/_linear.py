@@ -10,9 +10,14 @@ batched, so the two stay transposes of each other under ``vmap``.
 
 The rule uses JAX internals (``jax._src``). :data:`AVAILABLE` is False when they are not as
 this module expects (another JAX version); callers then fall back to plain differentiation,
-which is correct, only slower. Only first derivatives go through ``linear``: the residuals
-must not carry tangents (``shade`` calls it from inside its custom JVP rule, where they do
-not, for first derivatives).
+which is correct, only slower.
+
+JAX's JVP rule for ``linear_call`` asserts that the residuals carry no tangent, which is what
+second derivatives need (``jax.hessian`` of a loss through ``shade`` differentiates the
+transposed call with respect to its residuals, the primal point). The rule is therefore
+extended here: where residual tangents are nonzero, the tangent is the custom call on the
+linear tangents plus the plain JVP of the callee's jaxpr with respect to the residuals;
+elsewhere JAX's own rule runs unchanged.
 """
 
 from __future__ import annotations
@@ -26,10 +31,13 @@ try:  # pragma: no cover - which branch runs depends on the installed JAX
     from jax._src import core as _core
     from jax._src.custom_derivatives import linear_call as _linear_call
     from jax._src.custom_derivatives import linear_call_p as _linear_call_p
+    from jax._src.interpreters import ad as _ad
     from jax._src.interpreters import batching as _batching
 
     _batching.fancy_primitive_batchers  # noqa: B018 (checks that the registry exists)
     _batching.batch_jaxpr  # noqa: B018
+    _JAX_JVP = _ad.primitive_jvps[_linear_call_p]
+    _ad.Zero, _ad.instantiate_zeros, _core.eval_jaxpr  # noqa: B018 (checks they exist)
     AVAILABLE = True
 except (ImportError, AttributeError):  # pragma: no cover
     AVAILABLE = False
@@ -86,6 +94,28 @@ def _batch_rule(axis_data, args, dims, *, callee, transpose_thunk, num_callee_co
     return outs, [0] * len(outs)
 
 
+def _jvp_rule(primals, tangents, *, callee, transpose_thunk, num_callee_consts, num_res):
+    split = num_callee_consts + num_res
+    fixed = tangents[:split]
+    if all(type(t) is _ad.Zero for t in fixed):
+        return _JAX_JVP(primals, tangents, callee=callee, transpose_thunk=transpose_thunk,
+                        num_callee_consts=num_callee_consts, num_res=num_res)
+    params = dict(callee=callee, transpose_thunk=transpose_thunk,
+                  num_callee_consts=num_callee_consts, num_res=num_res)
+    out = _linear_call_p.bind(*primals, **params)
+    linear_part = _linear_call_p.bind(
+        *primals[:split], *(_ad.instantiate_zeros(t) for t in tangents[split:]), **params)
+    linear = primals[split:]
+
+    def through_fixed(*fixed_values):
+        return _core.eval_jaxpr(callee.jaxpr, callee.consts, *fixed_values, *linear)
+
+    _, fixed_part = jax.jvp(through_fixed, tuple(primals[:split]),
+                            tuple(_ad.instantiate_zeros(t) for t in fixed))
+    return out, [a + b for a, b in zip(linear_part, fixed_part, strict=True)]
+
+
 if AVAILABLE:
     _batching.fancy_primitive_batchers.setdefault(_linear_call_p, _batch_rule)
-    del _core
+    if _ad.primitive_jvps[_linear_call_p] is _JAX_JVP:
+        _ad.primitive_jvps[_linear_call_p] = _jvp_rule

@@ -55,8 +55,8 @@ def test_hand_vjp_probe_quick(tmp_path):
                           env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads((tmp_path / "hand_vjp.json").read_text())
-    for key in ("hand_backward", "fused_backward"):
+    for key in ("hand_backward", "tiled_hand_backward", "fused_backward"):
         errors = result[key]["gradient_rel_err"]
         assert len(errors) == 9 and all(v < 1e-3 for v in errors.values()), (key, errors)
-    for key in ("hand_backward", "fused_backward", "dl_value_and_grad"):
+    for key in ("hand_backward", "tiled_hand_backward", "fused_backward", "dl_value_and_grad"):
         assert result[key]["median_ms"] > 0 and result[key]["kernels"] > 0

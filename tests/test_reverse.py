@@ -161,3 +161,29 @@ def test_linear_uses_its_transpose_also_under_vmap():
     g = jax.vmap(lambda r, x: jax.grad(
         lambda x: jnp.sum(_linear.linear(lambda r, x: _scaled(x, r), _wrong_transpose, r, x)))(x))
     np.testing.assert_allclose(g(rs, xs), 2.0 * rs)
+
+
+def test_second_derivatives(x64, small_tiles, monkeypatch):
+    """``jax.hessian`` differentiates the transposed call with respect to the primal point
+    (JAX's own ``linear_call`` JVP rule asserts there; ``_linear`` extends it)."""
+    case = dict(CASES["image"])
+    scene, gbuffer = ref.random_case(case.pop("seed"), **case)
+    s, g = to_dl(scene, gbuffer)
+
+    def loss(position):
+        sc = eqx.tree_at(lambda sc: sc.lights[0].position, s, position)
+        return jnp.sum(dl.shade(sc, g) ** 2)
+
+    p = s.lights[0].position
+    hess = jax.hessian(loss)(p)
+    assert hess.shape == p.shape * 2 and bool(jnp.all(jnp.isfinite(hess)))
+    grad = jax.grad(loss)
+    h = 1e-6
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        d = jnp.asarray(rng.normal(size=p.shape))
+        fd = (grad(p + h * d) - grad(p - h * d)) / (2 * h)
+        np.testing.assert_allclose(jnp.tensordot(hess, d, d.ndim), fd, rtol=1e-6, atol=1e-8)
+    monkeypatch.setattr(_linear, "AVAILABLE", False)
+    jax.clear_caches()
+    np.testing.assert_allclose(jax.hessian(loss)(p), hess, rtol=1e-10, atol=1e-12)
