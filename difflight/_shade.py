@@ -85,6 +85,46 @@ def _expand(x: Array, domain: tuple[int, ...]) -> Array:
     return x
 
 
+# Two identities for the derivative formulation that change only how XLA compiles its
+# transpose. Reverse mode transposes every linear op; a broadcast becomes a reduction, and
+# XLA CPU runs a reduction over a size-3 axis as a separate library call (~150 us per
+# 16384-sample tile, 3 per light), and fuses the computation of a map's cotangent into the
+# in-place write of it into the stacked output (strided, unvectorised: ~400 us per tile and
+# map). A dot is neither: its operands are materialised and it runs at memory speed. Measured
+# on benchmarks/shading.py's workload: forward + gradient 272 -> ~190 ms.
+
+
+@jax.custom_jvp
+def _broadcast3(x: Array) -> Array:
+    """A ``(1, *b)`` plane broadcast to ``(3, *b)``; the tangent is ``ones(3, 1) @ dx``."""
+    return jnp.broadcast_to(x, (3,) + x.shape[1:])
+
+
+@_broadcast3.defjvp
+def _broadcast3_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return _broadcast3(x), jnp.tensordot(jnp.ones((3, 1), dx.dtype), dx, axes=1)
+
+
+def _to_channels(x: Array | None) -> Array | None:
+    """A per-sample factor ``(1, *b)`` on the colour domain (see ``_broadcast3``)."""
+    if x is None or x.ndim == 0 or x.shape[0] != 1:
+        return x
+    return _broadcast3(x)
+
+
+@jax.custom_jvp
+def _dot_identity(x: Array) -> Array:
+    """``x``; the tangent is ``dx @ eye(c)`` (so the cotangent is materialised by a dot)."""
+    return x
+
+
+@_dot_identity.defjvp
+def _dot_identity_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return x, jnp.tensordot(dx, jnp.eye(dx.shape[-1], dtype=dx.dtype), axes=1)
+
+
 def _check_map(x: Array | None, name: str, batch: tuple[int, ...]) -> None:
     if x is None or x.ndim <= 1:
         return
@@ -193,6 +233,8 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
     def contribution(lt, samples):
         px = _pixels(samples, channels, with_eye)
         f = _fast.light_terms(lt, px.normal, px.position, px.to_eye, px.shininess, specular)
+        if channels == 1:
+            f = f._replace(**{k: _to_channels(v) for k, v in f._asdict().items()})
         with jax.named_scope("diffuse"):
             direct = _column(lt.diffuse, nb) * px.kd * f.lambert
         if f.spec is not None:
@@ -313,6 +355,8 @@ def _tiled_evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) ->
     @jax.checkpoint
     def one_tile(x):
         maps, bufs, ok = x
+        maps = [_dot_identity(m) for m in maps]
+        bufs = [_dot_identity(b) for b in bufs]
         sc = eqx.tree_at(lambda s: [getattr(s.material, n) for n in names], scene, maps)
         gb = eqx.tree_at(lambda g: [getattr(g, n) for n in buffers], gbuffer, bufs)
         gb = eqx.tree_at(lambda g: g.mask, gb, None, is_leaf=lambda v: v is None)
