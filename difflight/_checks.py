@@ -67,6 +67,10 @@ def check_last_axis(x: jax.Array, name: str, sizes: tuple[int, ...], what: str) 
 def broadcast_lights(x: jax.Array, n: int, tail: tuple[int, ...], name: str) -> jax.Array:
     """Give ``x`` the leading light axis: shapes ``tail`` or ``(n, *tail)``; scalars broadcast."""
     if x.ndim == 0 or x.shape == tail:
+        if is_concrete(x):
+            # On the host, then one transfer: in jax 0.10 ``jnp.broadcast_to`` of a concrete
+            # array compiles a small program for every new light count (~13 ms per field).
+            return jax.device_put(np.broadcast_to(np.asarray(x), (n, *tail)))
         return jnp.broadcast_to(x, (n, *tail))
     if x.shape == (n, *tail):
         return x

@@ -786,3 +786,26 @@ def test_gbuffer_from_numpy_compiles_nothing(caplog):
     compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
     assert not compiled, compiled
     assert gb.normal.dtype == jnp.result_type(float) and gb.albedo.dtype == np.float32
+
+
+def test_lights_of_a_new_count_compile_nothing(caplog):
+    """Fields given without the light axis are broadcast on the host (jnp.broadcast_to of a
+    concrete array compiles a program per new light count in jax 0.10: ~66 ms a light)."""
+    n = 23  # a light count no other test uses
+    with jax.log_compiles(True), caplog.at_level("WARNING"):
+        lights = [
+            dl.PointLight(np.zeros((n, 3)), ambient=0.1, diffuse=(1.0, 0.9, 0.8), specular=0.5,
+                          attenuation=(1.0, 0.1, 0.01)),
+            dl.SpotLight(np.zeros((n, 3)), (0.0, 0.0, -1.0), inner_angle=0.2, outer_angle=0.4,
+                         falloff=1.0, ambient=0.1, diffuse=1.0, specular=0.5),
+            dl.DirectionalLight(np.ones((n, 3)), ambient=0.1, diffuse=1.0, specular=0.5),
+        ]
+    compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    assert not compiled, compiled
+    for light in lights:
+        assert light.count == n
+        np.testing.assert_array_equal(np.asarray(light.ambient), np.full((n, 3), 0.1, np.float32))
+        assert light.ambient.dtype == jnp.result_type(float)
+    np.testing.assert_array_equal(np.asarray(lights[0].diffuse)[5], np.float32([1.0, 0.9, 0.8]))
+    np.testing.assert_array_equal(np.asarray(lights[0].attenuation)[n - 1],
+                                  np.float32([1.0, 0.1, 0.01]))
