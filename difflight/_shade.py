@@ -25,8 +25,9 @@ How it is laid out for speed (every choice measured by benchmarks/shading.py, XL
 * Forward and reverse mode differentiate that formulation differently (``_linear``): forward
   mode on the whole image (one fused pass), reverse mode tile by tile (``_tiled_evaluate``):
   the backward pass of a whole image is some 190 separate loops, each writing a plane to
-  memory; on tiles of ``_TILE`` samples those planes stay in cache (1.7 times faster at
-  1024 x 1024, and the peak memory of a gradient is bounded by the tile).
+  memory; on tiles of ``_TILE`` samples those planes stay in cache (1.8 times faster at
+  1024 x 1024, and the peak memory of a gradient is bounded by the tile). Two identities
+  (``_broadcast3``, ``_dot_identity``) then steer how XLA compiles the transpose (1.7 times).
 * Lights of one module go through a ``lax.scan`` (the program does not grow with the light
   count), ``_LIGHTS_PER_PASS`` lights per iteration, with the per-light term checkpointed. The
   per-sample inputs enter each iteration through an ``optimization_barrier``: otherwise XLA
@@ -125,8 +126,13 @@ def _dot_identity_jvp(primals, tangents):
     return x, jnp.tensordot(dx, jnp.eye(dx.shape[-1], dtype=dx.dtype), axes=1)
 
 
+def _is_map(x: Array | None) -> bool:
+    """A per-sample material field ``(..., c)``; scalars and RGB triples are not."""
+    return x is not None and x.ndim >= 2
+
+
 def _check_map(x: Array | None, name: str, batch: tuple[int, ...]) -> None:
-    if x is None or x.ndim <= 1:
+    if not _is_map(x):
         return
     try:
         ok = np.broadcast_shapes(tuple(x.shape[:-1]), batch) == batch
@@ -316,11 +322,6 @@ def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels
     return jnp.where(valid, _terms.apply_fog(s, local, fog_color), fog_color)
 
 
-def _is_map(x: Array | None) -> bool:
-    """A per-sample material field ``(..., c)``; scalars and RGB triples are not."""
-    return x is not None and x.ndim >= 2
-
-
 def _tiled_evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> Array:
     """``_evaluate(..., 1)``, ``_TILE`` samples at a time (a ``lax.map`` over tiles).
 
@@ -383,7 +384,8 @@ def _image_jvp(primals, tangents):
         _, tangent = eqx.filter_jvp(lambda *a: _evaluate(*a, 1), primals, tuple(tangents))
         return primal_out, tangent
     leaves, treedef = jax.tree.flatten(primals)
-    diff = [i for i, t in enumerate(treedef.flatten_up_to(tuple(tangents))) if t is not None]
+    t_leaves = treedef.flatten_up_to(tuple(tangents))
+    diff = [i for i, t in enumerate(t_leaves) if t is not None]
     if not diff:
         return primal_out, jnp.zeros_like(primal_out)
 
@@ -403,7 +405,6 @@ def _image_jvp(primals, tangents):
                               *[res[i] for i in diff])
         return tuple(pullback(ct))
 
-    t_leaves = treedef.flatten_up_to(tuple(tangents))
     tangent = _linear.linear(jvp, vjp, tuple(leaves), tuple(t_leaves[i] for i in diff))
     return primal_out, tangent
 
@@ -471,7 +472,7 @@ def shade(
             "Material.kd: K_d must come from exactly one place, material.kd or gbuffer.albedo; "
             + ("both were given" if mat.kd is not None else "neither was given"))
     batch = gbuffer.shape
-    for name in ("ka", "kd", "ks", "shininess", "emissive"):
+    for name in _MATERIAL:
         _check_map(getattr(mat, name), f"Material.{name}", batch)
     try:
         return _shade(scene, gbuffer, eye, nonfinite)
