@@ -187,3 +187,30 @@ def test_second_derivatives(x64, small_tiles, monkeypatch):
     monkeypatch.setattr(_linear, "AVAILABLE", False)
     jax.clear_caches()
     np.testing.assert_allclose(jax.hessian(loss)(p), hess, rtol=1e-10, atol=1e-12)
+
+
+def test_masked_nonfinite_samples_stay_out_of_tiled_gradients(x64, small_tiles, monkeypatch):
+    """NaN / Inf samples (``nonfinite="mask"``) in several tiles: the tiled gradients are finite
+    and equal those of the plain path."""
+    case = dict(CASES["image"])
+    scene, gbuffer = ref.random_case(case.pop("seed"), **case)
+    normal = np.array(gbuffer["normal"])
+    position = np.array(gbuffer["position"])
+    normal[0, 0] = np.nan
+    position[5, 7] = np.inf
+    normal[8, 12] = -np.inf  # the last tile, beside its padding
+    gbuffer = dict(gbuffer, normal=normal, position=position)
+    s, g = to_dl(scene, gbuffer)
+    params, static = eqx.partition(s, eqx.is_inexact_array)
+
+    def loss(params):
+        return jnp.sum(dl.shade(eqx.combine(params, static), g, nonfinite="mask") ** 2)
+
+    tiled = jax.grad(loss)(params)
+    leaves = jax.tree.leaves(tiled)
+    assert leaves and all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+    monkeypatch.setattr(_linear, "AVAILABLE", False)
+    jax.clear_caches()
+    plain = jax.grad(loss)(params)
+    for a, b in zip(leaves, jax.tree.leaves(plain), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
