@@ -26,6 +26,7 @@ than all three (README, "Performance").
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import re
@@ -213,6 +214,84 @@ def tiled_hand_backward(maps, lights, ambient_global, w, rows: int = 16):
     return tuple(join(a) for a in ct), sums.sum(0), wka.sum(0)
 
 
+def _stacked_tile(maps, lights, ambient_global, w):
+    """:func:`hand_backward` on one tile (planes ``(T,)``) with the lights on an array axis:
+    every per-light quantity is one ``(N, T)`` array, the colour sums and map cotangents are
+    contractions over the light axis (dots)."""
+    n, pos, kd, ka, ks, ns = maps
+    ns = ns[0]
+    p, ia, id_, is_, c = lights
+    col = lambda a: a[:, None]  # noqa: E731
+    nh, _, _ = _unit_w(list(n))
+    view, _, _ = _unit_w([-x for x in pos])
+    to_light, d, inv_d = _unit_w([col(p[:, i]) - pos[i] for i in range(3)])  # (N, T)
+    ok_d = inv_d > 0
+    ndl = _dot(nh, to_light)
+    lit = ndl > 0
+    lam = jnp.where(lit, ndl, 0)
+    half, _, inv_h = _unit_w([to_light[i] + view[i] for i in range(3)])
+    ndh = _dot(nh, half)
+    cos = jnp.clip(ndh, 0, 1)
+    ok = lit & (cos > TINY)
+    log_c = jnp.log(jnp.where(ok, cos, 1))
+    spec = jnp.where(ok, jnp.exp(ns * log_c), 0)
+    c1, c2, c3 = col(c[:, 0]), col(c[:, 1]), col(c[:, 2])
+    q = c1 + d * (c2 + c3 * d)
+    unclamped = q > 1
+    att = jnp.where(unclamped, 1 / jnp.where(unclamped, q, 1), 1)
+    wa, wd, ws = att, att * lam, att * spec
+    mix = lambda a, b: jnp.einsum("nc,nt->ct", a, b)  # noqa: E731
+    wka, wkd, wks = w * ka, w * kd, w * ks
+    g_ka = w * (col(ambient_global) + mix(ia, wa))
+    g_kd, g_ks = w * mix(id_, wd), w * mix(is_, ws)
+    over = lambda a, m: jnp.einsum("nc,ct->nt", a, m)  # noqa: E731
+    u_a, u_d, u_s = over(ia, wka), over(id_, wkd), over(is_, wks)
+    g_q = jnp.where(unclamped, -(u_a + lam * u_d + spec * u_s) * att * att, 0)
+    g_lam, g_spec = att * u_d, att * u_s
+    g_ns = jnp.sum(g_spec * spec * log_c, 0)
+    g_ndh = jnp.where(ok & (ndh < 1), g_spec * ns * spec / jnp.where(ok, cos, 1), 0)
+    g_ndl = jnp.where(lit, g_lam, 0)
+    g_l = [g_ndl * nh[i] + g_ndh * (nh[i] - ndh * half[i]) * inv_h for i in range(3)]
+    l_g = _dot(to_light, g_l)
+    g_d = g_q * (c2 + 2 * c3 * d)
+    g_p = [jnp.where(ok_d, (g_l[i] - to_light[i] * l_g) * inv_d, 0) + g_d * to_light[i]
+           for i in range(3)]
+    geometric = [jnp.sum(x, 1) for x in g_p + [g_q, g_q * d, g_q * d * d]]
+    colours = [jnp.einsum("nt,ct->nc", a, m) for a, m in ((wa, wka), (wd, wkd), (ws, wks))]
+    sums = jnp.concatenate([jnp.stack(geometric, 1)] + colours, axis=1)  # (N, 15)
+    return (g_ka, g_kd, g_ks, g_ns, w), sums, jnp.sum(wka, 1)
+
+
+def stacked_hand_backward(maps, lights, ambient_global, w, tile: int = 16384):
+    """:func:`_stacked_tile` over tiles of ``tile`` samples, each tile's inputs carried into
+    its iteration by the one before (as ``dl.shade``'s reverse mode does: read through the
+    loop index inside the kernels, XLA CPU's loops stay scalar code)."""
+    c, height, width = w.shape
+    samples = height * width
+    n = samples // tile
+    if n * tile != samples:
+        raise ValueError(f"tile {tile} must divide the {samples} samples")
+
+    def cut(a):  # (c, H, W) -> (c, tiles, tile)
+        return a.reshape(a.shape[0], n, tile)
+
+    inputs = [cut(m) for m in maps] + [cut(w)]
+
+    def take(k):
+        k = jnp.minimum(k, n - 1)
+        return [jax.lax.dynamic_index_in_dim(a, k, 1, keepdims=False) for a in inputs]
+
+    def body(carry, _):
+        sums, wka, cur, k = carry
+        ct, s, wk = _stacked_tile(cur[:-1], lights, ambient_global, cur[-1])
+        return (sums + s, wka + wk, take(k + 1), k + 1), ct
+
+    zero = (jnp.zeros((lights[0].shape[0], 15), w.dtype), jnp.zeros(c, w.dtype))
+    (sums, wka, _, _), ct = jax.lax.scan(body, zero + (take(0), 0), length=n)
+    join = lambda a: jnp.moveaxis(a, 0, -2).reshape(a.shape[1:-1] + (height, width))  # noqa: E731
+    return tuple(join(a) for a in ct), sums, wka
+
+
 def n_kernels(exe) -> int:
     """Fusion instructions in the optimised module (the loop bodies' included)."""
     return len(re.findall(r" fusion\(", exe.as_text()))
@@ -243,7 +322,9 @@ def main(argv=None) -> int:
               "dl_value_and_grad": {**ours_ms, "compile_s": ours_compile,
                                     "kernels": n_kernels(ours)}}
     variants = (("hand_backward", hand_backward), ("tiled_hand_backward", tiled_hand_backward),
-                ("fused_backward", fused_backward))
+                ("fused_backward", fused_backward),
+                ("stacked_hand_backward", functools.partial(
+                    stacked_hand_backward, tile=min(16384, size * size))))
     for name, fn in variants:
         exe, seconds = shading.compiled(jax.jit(fn), args)
         times = shading.summary(shading.run_times(lambda exe=exe: exe(*args), reps))

@@ -23,11 +23,14 @@ How it is laid out for speed (every choice measured by benchmarks/shading.py, XL
   pixel on ``(1, *b)`` (a custom JVP): there the ``(3, *b)`` layout would triple every
   residual and cotangent, and the backward pass measured 2.5 times slower.
 * Forward and reverse mode differentiate that formulation differently (``_linear``): forward
-  mode on the whole image (one fused pass), reverse mode tile by tile (``_tiled_evaluate``):
-  the backward pass of a whole image is some 190 separate loops, each writing a plane to
-  memory; on tiles of ``_TILE`` samples those planes stay in cache (1.8 times faster at
-  1024 x 1024, and the peak memory of a gradient is bounded by the tile). Two identities
-  (``_broadcast3``, ``_dot_identity``) then steer how XLA compiles the transpose (1.7 times).
+  mode on the whole image (one fused pass), reverse mode tile by tile (``_tiled_vjp``, an
+  explicit scan of per-tile VJPs): the backward pass of a whole image is some 190 separate
+  loops, each writing a plane to memory; on tiles of ``_TILE`` samples those planes stay in
+  cache (1.8 times faster at 1024 x 1024, and the peak memory of a gradient is bounded by the
+  tile). Each tile's inputs reach it through the scan's carry (read through the loop index,
+  every kernel of the tile stayed scalar code), its lights on an array axis
+  (``_stacked_light_group``), and three identities (``_rows``, ``_spread``,
+  ``_dot_identity``) turn the reductions of the transpose into dots.
 * Lights of one module go through a ``lax.scan`` (the program does not grow with the light
   count), ``_LIGHTS_PER_PASS`` lights per iteration, with the per-light term checkpointed. The
   per-sample inputs enter each iteration through an ``optimization_barrier``: otherwise XLA
@@ -37,6 +40,7 @@ How it is laid out for speed (every choice measured by benchmarks/shading.py, XL
 
 from __future__ import annotations
 
+import functools
 from typing import Literal
 
 import equinox as eqx
@@ -48,7 +52,7 @@ from jaxtyping import Array, Float
 from . import _fast, _linear, _terms
 from ._checks import as_float, is_concrete
 from ._gbuffer import GBuffer
-from ._lights import AbstractLight, _column
+from ._lights import AbstractLight, PointLight, SpotLight, _column
 from ._scene import Scene
 
 __all__ = ["shade"]
@@ -61,8 +65,8 @@ _BUFFERS = ("normal", "position", "albedo")
 # and the running sum once per light. Compile time grows with this number, not with N.
 _LIGHTS_PER_PASS = 4
 
-# Samples per tile of the reverse-mode pass (``_tiled_evaluate``): a tile's intermediates stay
-# in a core's cache. 8k to 32k measured the same at 1024 x 1024; 64k was 1.4 times slower.
+# Samples per tile of the reverse-mode pass (``_tiled_vjp``): a tile's intermediates stay in
+# a core's cache. 8k to 32k measured the same at 1024 x 1024; 64k was 1.4 times slower.
 _TILE = 16384
 
 _MATERIAL = ("ka", "kd", "ks", "shininess", "emissive")
@@ -86,32 +90,13 @@ def _expand(x: Array, domain: tuple[int, ...]) -> Array:
     return x
 
 
-# Two identities for the derivative formulation that change only how XLA compiles its
-# transpose. Reverse mode transposes every linear op; a broadcast becomes a reduction, and
-# XLA CPU runs a reduction over a size-3 axis as a separate library call (~150 us per
-# 16384-sample tile, 3 per light), and fuses the computation of a map's cotangent into the
-# in-place write of it into the stacked output (strided, unvectorised: ~400 us per tile and
-# map). A dot is neither: its operands are materialised and it runs at memory speed. Measured
-# on benchmarks/shading.py's workload: forward + gradient 272 -> ~190 ms.
-
-
-@jax.custom_jvp
-def _broadcast3(x: Array) -> Array:
-    """A ``(1, *b)`` plane broadcast to ``(3, *b)``; the tangent is ``ones(3, 1) @ dx``."""
-    return jnp.broadcast_to(x, (3,) + x.shape[1:])
-
-
-@_broadcast3.defjvp
-def _broadcast3_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    return _broadcast3(x), jnp.tensordot(jnp.ones((3, 1), dx.dtype), dx, axes=1)
-
-
-def _to_channels(x: Array | None) -> Array | None:
-    """A per-sample factor ``(1, *b)`` on the colour domain (see ``_broadcast3``)."""
-    if x is None or x.ndim == 0 or x.shape[0] != 1:
-        return x
-    return _broadcast3(x)
+# Three identities for the reverse-mode formulation that change only how XLA compiles its
+# transpose. Reverse mode transposes every linear op; a broadcast becomes a reduction, and XLA
+# CPU runs a reduction over a small axis (the lights, the colour channels) or over a tile's
+# samples as a separate, slow library call (1.1 ms per 16384-sample tile for the sum over 4
+# lights), and fuses the computation of a map's cotangent into the in-place write of it into
+# the stacked output (strided, unvectorised: ~400 us per tile and map). A dot is neither: its
+# operands are materialised and it runs at memory speed.
 
 
 @jax.custom_jvp
@@ -124,6 +109,33 @@ def _dot_identity(x: Array) -> Array:
 def _dot_identity_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     return x, jnp.tensordot(dx, jnp.eye(dx.shape[-1], dtype=dx.dtype), axes=1)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _rows(x: Array, n: int) -> Array:
+    """``x`` repeated along a new leading axis of ``n`` (one row per light); the tangent is
+    ``ones(n, 1) @ dx``, so the cotangent (a sum over the lights) is a dot."""
+    return jnp.broadcast_to(x, (n,) + x.shape)
+
+
+@_rows.defjvp
+def _rows_jvp(n, primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return _rows(x, n), jnp.tensordot(jnp.ones((n, 1), dx.dtype), dx[None], axes=1)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _spread(x: Array, plane: tuple[int, ...]) -> Array:
+    """A light field ``x`` broadcast over the sample plane (``x.shape + plane``); the tangent is
+    ``dx @ ones(1, prod(plane))``, so the cotangent (a sum over the samples) is a dot."""
+    return jnp.broadcast_to(x.reshape(x.shape + (1,) * len(plane)), x.shape + plane)
+
+
+@_spread.defjvp
+def _spread_jvp(plane, primals, tangents):
+    (x,), (dx,) = primals, tangents
+    ones = jnp.ones((1, int(np.prod(plane))), dx.dtype)
+    return _spread(x, plane), jnp.tensordot(dx[..., None], ones, axes=1).reshape(x.shape + plane)
 
 
 def _is_map(x: Array | None) -> bool:
@@ -239,8 +251,6 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
     def contribution(lt, samples):
         px = _pixels(samples, channels, with_eye)
         f = _fast.light_terms(lt, px.normal, px.position, px.to_eye, px.shininess, specular)
-        if channels == 1:
-            f = f._replace(**{k: _to_channels(v) for k, v in f._asdict().items()})
         with jax.named_scope("diffuse"):
             direct = _column(lt.diffuse, nb) * px.kd * f.lambert
         if f.spec is not None:
@@ -297,11 +307,87 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
     return from_total(carry[0])
 
 
-def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels: int) -> Array:
+def _stacked_light_group(light: AbstractLight, samples: _Samples, specular: str | None,
+                         with_eye: bool) -> Array:
+    """``_light_group`` for the derivative formulation (``channels=1``): the lights of a pass
+    on an array axis.
+
+    Each pass ``vmap``s one light's factors (``Att``, ``Spot``, ``lambert``, ``spec``) over
+    ``_LIGHTS_PER_PASS`` lights, ``(k, 1, *b)`` planes, and mixes them into the colour domain
+    by contractions over the light axis, ``Kd * einsum("lc,l...", I_d, Att Spot lambert)``
+    and so on. Reverse mode then works on ``(k, T)`` planes (k times fewer, larger kernels than
+    one light at a time) and the per-sample inputs reach the lights through ``_rows``, the
+    light positions and attenuation coefficients reach the samples through ``_spread``: both
+    broadcasts transpose to dots. XLA CPU runs the reductions they otherwise become (over the
+    light axis, 1.1 ms per 16384-sample tile, and over the samples) as slow library calls.
+    Measured on benchmarks/shading.py's workload: forward + gradient ~150 -> ~128 ms.
+    """
+    plane = samples.normal[0].shape
+    k = _LIGHTS_PER_PASS
+
+    def chunk(lts, smp):
+        px = _pixels(smp, 1, with_eye)
+        n = jax.tree.leaves(lts)[0].shape[0]
+        if isinstance(lts, PointLight | SpotLight):
+            fields = [f for f in ("position", "attenuation") if getattr(lts, f) is not None]
+            lts = eqx.tree_at(lambda lt: [getattr(lt, f) for f in fields], lts,
+                              [_spread(getattr(lts, f), (1,) + plane) for f in fields])
+
+        def rows(v):
+            return None if v is None else tuple(_rows(c, n) for c in v)
+
+        shin = px.shininess
+        shin_axis = None if shin.ndim == 0 else 0
+        f = jax.vmap(lambda lt, nrm, pos, eye, shin: _fast.light_terms(
+            lt, nrm, pos, eye, shin, specular), in_axes=(0, 0, 0, 0, shin_axis))(
+            lts, rows(px.normal), rows(px.position), rows(px.to_eye),
+            shin if shin_axis is None else _rows(shin, n))
+        mix = functools.partial(jnp.einsum, "lc,l...->c...")
+        geometric = f.lambert if f.spot is None else f.spot * f.lambert
+        with jax.named_scope("diffuse"):
+            direct = px.kd * mix(lts.diffuse, _attenuated(f, geometric)[:, 0])
+        if f.spec is not None:
+            glossy = f.spec if f.spot is None else f.spot * f.spec
+            direct = direct + px.ks * mix(lts.specular, _attenuated(f, glossy)[:, 0])
+        if f.attenuation is None:
+            ambient = jnp.sum(lts.ambient, 0).reshape((3,) + (1,) * len(plane))
+        else:
+            ambient = mix(lts.ambient, f.attenuation[:, 0])
+        return jnp.broadcast_to(_terms.ambient(ambient, px.ka) + direct, (3,) + plane)
+
+    chunk = jax.checkpoint(chunk, prevent_cse=False)
+    full = (light.count // k) * k
+    total = None
+    if full == k:
+        total = chunk(jax.tree.map(lambda a: a[:k], light), samples)
+    elif full:
+        head = jax.tree.map(lambda a: a[:full].reshape((full // k, k) + a.shape[1:]), light)
+
+        def one_pass(carry, lts):
+            acc, smp = carry
+            smp = jax.lax.optimization_barrier(smp)
+            return (acc + chunk(lts, smp), smp), None
+
+        zero = jnp.zeros((3,) + plane, samples.normal[0].dtype)
+        total = jax.lax.scan(one_pass, (zero, samples), head)[0][0]
+    if full < light.count:
+        rest = chunk(jax.tree.map(lambda a: a[full:], light), samples)
+        total = rest if total is None else total + rest
+    return total
+
+
+def _attenuated(f: _fast.LightTerms, x: Array) -> Array:
+    return x if f.attenuation is None else f.attenuation * x
+
+
+def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels: int,
+              stacked: bool = False) -> Array:
     """The whole equation, ``(3, *b)`` planar; the per-sample geometry on ``(channels, *b)``.
 
     ``channels=3`` is the fast forward pass, ``channels=1`` the formulation derivatives are
-    taken of (module docstring). ``valid`` (``(*b)`` bool) marks the samples to shade.
+    taken of (module docstring); with ``stacked`` (reverse mode) the lights of a pass are on
+    an array axis (``_stacked_light_group``). ``valid`` (``(*b)`` bool) marks the samples to
+    shade.
     """
     batch = gbuffer.shape
     nb = len(batch)
@@ -312,7 +398,10 @@ def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels
     with jax.named_scope("emissive"):
         local = px.emissive + _terms.ambient(_column(global_ambient, nb), px.ka)
     for light in scene.lights:
-        local = local + _light_group(light, samples, channels, scene.specular, with_eye)
+        if stacked:
+            local = local + _stacked_light_group(light, samples, scene.specular, with_eye)
+        else:
+            local = local + _light_group(light, samples, channels, scene.specular, with_eye)
     local = jnp.broadcast_to(local, (3,) + batch)
 
     if scene.fog is None:
@@ -322,21 +411,35 @@ def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels
     return jnp.where(valid, _terms.apply_fog(s, local, fog_color), fog_color)
 
 
-def _tiled_evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> Array:
-    """``_evaluate(..., 1)``, ``_TILE`` samples at a time (a ``lax.map`` over tiles).
+def _unbroadcast(ct: Array, shape: tuple[int, ...]) -> Array:
+    """The cotangent of ``broadcast_to(x, ct.shape)`` for ``x`` of ``shape``."""
+    lead = ct.ndim - len(shape)
+    axes = tuple(range(lead)) + tuple(
+        lead + i for i, n in enumerate(shape) if n == 1 and ct.shape[lead + i] != 1)
+    return jnp.sum(ct, axes, keepdims=True).reshape(shape) if axes else ct
 
-    What reverse mode differentiates. Every per-sample array (G-buffer, ``valid``, material
-    maps) is flattened, padded with masked samples to whole tiles and cut into tiles; scalars
-    and RGB triples are shared by all tiles. Each tile is ``jax.checkpoint``-ed, so the
-    backward pass recomputes a tile's forward quantities from its inputs instead of saving
-    them: every intermediate of a tile's backward pass is a ``(_TILE,)`` plane that stays in
-    cache (on the whole image each was a round trip to memory), and the scan's transpose sums
-    the cotangents of the shared parameters tile by tile.
+
+def _tiled_vjp(treedef, res: list, diff: list[int], ct: Array) -> list[Array]:
+    """Cotangents of the ``diff`` leaves of ``_evaluate(*unflatten(res), 1)`` for the output
+    cotangent ``ct`` (``(3, *b)``), computed ``_TILE`` samples at a time.
+
+    An explicit scan over the tiles: each iteration takes the VJP of one tile's equation (its
+    forward quantities recomputed there, its intermediates ``(_TILE,)`` planes that stay in
+    cache), emits the cotangents of the tile's per-sample inputs and adds those of the shared
+    parameters (lights, scalars) to the carry. Every per-sample array (G-buffer, ``valid``,
+    material maps) is flattened, padded with masked samples to whole tiles and cut into tiles.
+
+    Each iteration's inputs ride in the carry, sliced by the iteration before: read through the
+    loop index instead, every kernel of the tile loads the index inside its innermost loop and
+    LLVM leaves the loop scalar (measured on benchmarks/shading.py's workload: 2x).
     """
+    scene, gbuffer, eye, valid = treedef.unflatten(list(res))
     batch = gbuffer.shape
     samples = int(np.prod(batch))
     if samples <= _TILE:
-        return _evaluate(scene, gbuffer, eye, valid, 1)
+        _, pullback = jax.vjp(
+            lambda *d: _evaluate(*_with(treedef, res, diff, d), 1, True), *[res[i] for i in diff])
+        return list(pullback(ct))
     tiles = -(-samples // _TILE)
     pad = tiles * _TILE - samples
 
@@ -347,25 +450,61 @@ def _tiled_evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) ->
             flat = jnp.pad(flat, [(0, pad)] + [(0, 0)] * len(trailing))
         return flat.reshape((tiles, _TILE) + trailing)
 
-    mat = scene.material
-    names = [n for n in _MATERIAL if _is_map(getattr(mat, n))]
-    buffers = [n for n in _BUFFERS if getattr(gbuffer, n) is not None]
-    xs = ([cut(getattr(mat, n)) for n in names], [cut(getattr(gbuffer, n)) for n in buffers],
-          cut(valid[..., None]))
+    # Which leaves are per-sample: their positions in ``res``.
+    where = treedef.unflatten(list(range(len(res))))
+    mat = where[0].material
+    per_sample = [getattr(mat, n) for n in _MATERIAL if _is_map(getattr(scene.material, n))]
+    per_sample += [getattr(where[1], n) for n in _BUFFERS if getattr(gbuffer, n) is not None]
+    per_sample.append(where[3])
+    stacked = [cut(res[i][..., None] if i == where[3] else res[i]) for i in per_sample]
+    ct_tiles = jnp.moveaxis(
+        jnp.pad(ct.reshape(3, samples), [(0, 0), (0, pad)]).reshape(3, tiles, _TILE), 1, 0)
+    stacked.append(ct_tiles)
+    tile_diff = [i for i in diff if i in per_sample]
+    shared_diff = [i for i in diff if i not in per_sample]
 
-    @jax.checkpoint
-    def one_tile(x):
-        maps, bufs, ok = x
-        maps = [_dot_identity(m) for m in maps]
-        bufs = [_dot_identity(b) for b in bufs]
-        sc = eqx.tree_at(lambda s: [getattr(s.material, n) for n in names], scene, maps)
-        gb = eqx.tree_at(lambda g: [getattr(g, n) for n in buffers], gbuffer, bufs)
-        gb = eqx.tree_at(lambda g: g.mask, gb, None, is_leaf=lambda v: v is None)
-        return _evaluate(sc, gb, eye, ok[:, 0], 1)
+    def take(k):
+        k = jnp.minimum(k, tiles - 1)
+        return [jax.lax.dynamic_index_in_dim(a, k, keepdims=False) for a in stacked]
 
-    out = jax.lax.map(one_tile, xs)  # (tiles, 3, _TILE)
-    out = jnp.moveaxis(out, 1, 0).reshape(3, tiles * _TILE)[:, :samples]
-    return out.reshape((3,) + batch)
+    def body(carry, _):
+        acc, cur, k = carry
+        leaves = list(res)
+        for i, x in zip(per_sample, cur[:-1], strict=True):
+            leaves[i] = x[:, 0] if i == where[3] else x
+        tile_ct = cur[-1]
+
+        def tile(tile_d, shared_d):
+            full = list(leaves)
+            for i, v in zip(tile_diff, tile_d, strict=True):
+                full[i] = _dot_identity(v)
+            for i, v in zip(shared_diff, shared_d, strict=True):
+                full[i] = v
+            sc, gb, e, ok = treedef.unflatten(full)
+            return _evaluate(sc, gb, e, ok, 1, True)
+
+        _, pullback = jax.vjp(tile, [leaves[i] for i in tile_diff],
+                              [leaves[i] for i in shared_diff])
+        t_ct, s_ct = pullback(tile_ct)
+        acc = [a + b for a, b in zip(acc, s_ct, strict=True)]
+        return (acc, take(k + 1), k + 1), t_ct
+
+    zeros = [jnp.zeros_like(res[i]) for i in shared_diff]
+    (shared_cts, _, _), tile_cts = jax.lax.scan(body, (zeros, take(0), 0), length=tiles)
+    out = dict(zip(shared_diff, shared_cts, strict=True))
+    for i, t in zip(tile_diff, tile_cts, strict=True):
+        full = t.reshape((tiles * _TILE,) + t.shape[2:])[:samples]
+        full = full.reshape(batch + t.shape[2:])
+        out[i] = _unbroadcast(full, res[i].shape)
+    return [out[i] for i in diff]
+
+
+def _with(treedef, res: list, diff: list[int], values) -> tuple:
+    """The primals ``unflatten(res)`` with the ``diff`` leaves replaced by ``values``."""
+    full = list(res)
+    for i, v in zip(diff, values, strict=True):
+        full[i] = v
+    return treedef.unflatten(full)
 
 
 @eqx.filter_custom_jvp
@@ -377,7 +516,7 @@ def _image(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> Array:
 @_image.def_jvp
 def _image_jvp(primals, tangents):
     """Forward mode: the JVP of ``_evaluate(..., 1)`` on the whole image (one fused pass).
-    Reverse mode: its transpose is the VJP of the tiled formulation (``_tiled_evaluate``),
+    Reverse mode: its transpose is the tile-by-tile VJP of the same equation (``_tiled_vjp``),
     through ``_linear.linear``; JAX would otherwise transpose the whole-image JVP."""
     primal_out = _evaluate(*primals, 3)
     if not _linear.AVAILABLE:
@@ -389,21 +528,13 @@ def _image_jvp(primals, tangents):
     if not diff:
         return primal_out, jnp.zeros_like(primal_out)
 
-    def rebuild(res, values):
-        full = list(res)
-        for i, v in zip(diff, values, strict=True):
-            full[i] = v
-        return treedef.unflatten(full)
-
     def jvp(res, lin):
-        tang = rebuild([None] * len(res), lin)
+        tang = _with(treedef, [None] * len(res), diff, lin)
         return eqx.filter_jvp(lambda *a: _evaluate(*a, 1), treedef.unflatten(list(res)),
                               tuple(tang))[1]
 
     def vjp(res, ct):
-        _, pullback = jax.vjp(lambda *d: _tiled_evaluate(*rebuild(res, d)),
-                              *[res[i] for i in diff])
-        return tuple(pullback(ct))
+        return tuple(_tiled_vjp(treedef, list(res), diff, ct))
 
     tangent = _linear.linear(jvp, vjp, tuple(leaves), tuple(t_leaves[i] for i in diff))
     return primal_out, tangent

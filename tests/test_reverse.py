@@ -2,7 +2,7 @@
 
 ``shade``'s custom JVP hands JAX a linear map (``difflight._linear.linear``) whose forward is the
 JVP of the whole-image formulation and whose transpose is the VJP of the same formulation
-evaluated tile by tile (``_shade._tiled_evaluate``). Tested here, with tiles made small
+evaluated tile by tile (``_shade._tiled_vjp``). Tested here, with tiles made small
 (``_TILE = 64``) so that small G-buffers cut into several tiles, the last one padded:
 
 * reverse-mode gradients agree with forward-mode directional derivatives, with central
@@ -49,6 +49,9 @@ CASES = {
     # 200 mesh vertices, four tiles; Phong, albedo in the G-buffer, lights in passes
     "mesh": dict(seed=32, shape=(10, 20), flatten=True, specular="phong", fog=False, maps=False,
                  kd_in_gbuffer=True, attenuation="on", point=(6,), directional=(1,), spot=(1,)),
+    # 135 samples (3 tiles), modules of 9 and 5 lights: passes of _LIGHTS_PER_PASS plus a rest
+    "passes": dict(seed=33, shape=(9, 15), specular="blinn", fog=False, maps=True,
+                   attenuation="on", point=(9,), directional=(), spot=(5,)),
 }
 
 
@@ -214,3 +217,67 @@ def test_masked_nonfinite_samples_stay_out_of_tiled_gradients(x64, small_tiles, 
     plain = jax.grad(loss)(params)
     for a, b in zip(leaves, jax.tree.leaves(plain), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_tiled_gradient_of_broadcast_maps(x64, small_tiles, monkeypatch):
+    """Material maps that broadcast against the sample shape (one row of ``K_a`` for every
+    image row, one shininess per row): the tiles see them broadcast, and the cotangents are
+    summed back to the maps' own shapes, equal to the plain path's and to finite differences."""
+    case = dict(CASES["image"])
+    scene, gbuffer = ref.random_case(case.pop("seed"), **case)
+    s, g = to_dl(scene, gbuffer)
+    h, w = g.shape
+    ka = jnp.asarray(np.random.default_rng(7).uniform(0.05, 0.3, (1, w, 3)))
+    shininess = jnp.asarray(np.random.default_rng(8).uniform(5.0, 40.0, (h, 1, 1)))
+    weight = jnp.asarray(np.random.default_rng(9).normal(size=g.shape + (3,)))
+
+    def loss(maps):
+        sc = eqx.tree_at(lambda sc: (sc.material.ka, sc.material.shininess), s, maps)
+        return jnp.sum(weight * dl.shade(sc, g))
+
+    maps = (ka, shininess)
+    tiled = jax.grad(loss)(maps)
+    assert tiled[0].shape == ka.shape and tiled[1].shape == shininess.shape
+    rng = np.random.default_rng(10)
+    d = tuple(jnp.asarray(rng.normal(size=m.shape)) for m in maps)
+    step = 1e-6
+    plus = tuple(m + step * t for m, t in zip(maps, d, strict=True))
+    minus = tuple(m - step * t for m, t in zip(maps, d, strict=True))
+    fd = (float(loss(plus)) - float(loss(minus))) / (2 * step)
+    dot = sum(float(jnp.vdot(a, b)) for a, b in zip(tiled, d, strict=True))
+    np.testing.assert_allclose(dot, fd, rtol=1e-6, atol=1e-8)
+    monkeypatch.setattr(_linear, "AVAILABLE", False)
+    jax.clear_caches()
+    for a, b in zip(tiled, jax.grad(loss)(maps), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_tile_inputs_ride_in_the_carry(small_tiles):
+    """Each iteration of the reverse-mode tile scan reads its tile from the carry (sliced by
+    the iteration before), not through the loop index: the scan's carry holds ``(TILE, 3)``
+    G-buffer tiles and the ``(3, TILE)`` output cotangent."""
+    loss, x, samples = _problem("image")
+    n_tiles = -(-samples // TILE)
+    (scan,) = _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), n_tiles)
+    consts, carry = scan.params["num_consts"], scan.params["num_carry"]
+    shapes = [tuple(v.aval.shape) for v in scan.invars[consts:consts + carry]]
+    assert (TILE, 3) in shapes and (3, TILE) in shapes, shapes
+
+
+def test_tile_backward_sums_over_lights_with_dots(small_tiles):
+    """In the tile scan, no per-sample plane is summed over the light axis of a pass by a
+    reduction (``_rows``: the sum is a dot; XLA CPU ran that reduction as a slow library
+    call). The "passes" case has passes of ``_LIGHTS_PER_PASS`` = 4 lights (and rests of 1);
+    its colour axes have 3 entries."""
+    assert _shade._LIGHTS_PER_PASS == 4
+    loss, x, samples = _problem("passes")
+    n_tiles = -(-samples // TILE)
+    (scan,) = _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), n_tiles)
+    eqns = all_eqns(scan.params["jaxpr"].jaxpr)
+    over_lights = [e for e in eqns if e.primitive.name == "reduce_sum"
+                   and 0 in e.params["axes"] and len(e.invars[0].aval.shape) >= 2
+                   and e.invars[0].aval.shape[0] == 4 and e.invars[0].aval.shape[-1] == TILE]
+    assert not over_lights, [str(e) for e in over_lights][:3]
+    light_dots = [e for e in eqns if e.primitive.name == "dot_general"
+                  and any(tuple(v.aval.shape)[:1] == (4,) for v in e.invars)]
+    assert light_dots
