@@ -18,9 +18,11 @@ and the map cotangents ``w att Ia``, ``w att Id lam``, ``w att Is spec``,
 ``dl.shade`` (a custom JVP whose transpose is JAX's VJP of the tiled formulation), the
 gradients are compared, and the number of kernels (fusions) XLA made of each is printed.
 ``fused_backward`` computes the same cotangents laid out like the forward pass (see its
-docstring), ``tiled_hand_backward`` runs ``hand_backward`` 16 rows at a time. Nothing here is
-used by the library: ``dl.shade``'s own reverse mode (tiled, differentiated by JAX) is faster
-than all three (README, "Performance").
+docstring), ``tiled_hand_backward`` runs ``hand_backward`` 16 rows at a time, and
+``stacked_hand_backward`` lays tiles out as ``dl.shade``'s reverse mode does (the lights on an
+array axis, each tile's inputs carried into its iteration). Nothing here is used by the
+library, whose reverse mode is JAX's VJP of the equation and covers every light type, fog and
+specular model; the README ("Performance") quotes the measured comparison.
 """
 
 from __future__ import annotations

@@ -12,7 +12,8 @@ albedo), ks, shininess and emissive; float32 on the CPU. Measured:
    one has no gradient); the three images and the two sets of gradients must agree, or the
    script fails; the memory-traffic floor (bytes each pixel must move / measured copy
    bandwidth);
-2. compile time against the number of lights (1, 4, 16, 64);
+2. compile time, forward and forward + gradient time against the number of lights (1, 4, 16,
+   64);
 3. the cost of each effect: diffuse only, + Blinn-Phong, + attenuation, + spot cone, + fog;
 4. peak RSS of forward plus backward at 1920 x 1080 with 16 lights (each in a subprocess, so
    peaks do not mix);
@@ -313,20 +314,22 @@ def child_times(height: int, width: int, n_lights: int, reps: int) -> dict:
 
 
 def child_sweep(height: int, width: int, n_lights: int, reps: int) -> dict:
-    """In a child process (a fresh heap, like a user's): compile times and forward time for
-    ``n_lights`` lights."""
+    """In a child process (a fresh heap, like a user's): compile times, forward time and
+    forward + gradient time for ``n_lights`` lights."""
     sweep_weight = jnp.ones((height, width, 3), jnp.float32)
     xn = make_inputs(height, width, n_lights, seed=2)
     f_args, fb_args = dl_args(xn, sweep_weight)
     df, dfb = dl_functions()
     exe, c_fwd = compiled(df, f_args)
     fwd_run = summary(run_times(lambda: exe(*f_args), reps))
-    _, c_fb = compiled(dfb, fb_args)
+    fb_exe, c_fb = compiled(dfb, fb_args)
+    fb_run = summary(run_times(lambda: fb_exe(*fb_args), max(3, reps // 2)))
     nf, _ = naive_functions()
     _, c_naive = compiled(nf, naive_args(xn, sweep_weight)[0])
     return {"lights": n_lights, "height": height, "width": width,
             "dl_compile_forward_s": c_fwd, "dl_compile_forward_backward_s": c_fb,
-            "naive_compile_forward_s": c_naive, "dl_forward": fwd_run}
+            "naive_compile_forward_s": c_naive, "dl_forward": fwd_run,
+            "dl_forward_backward": fb_run}
 
 
 def run_child(args: list[str], env_extra: dict | None = None, timeout: float = 300) -> dict:
@@ -430,7 +433,8 @@ def main(argv=None) -> int:
         sweep.append(entry)
         print(f"lights {n}: compile fwd {entry['dl_compile_forward_s']:.2f} s, fwd+bwd "
               f"{entry['dl_compile_forward_backward_s']:.2f} s, "
-              f"forward {entry['dl_forward']['median_ms']:.1f} ms", flush=True)
+              f"forward {entry['dl_forward']['median_ms']:.1f} ms, forward + gradient "
+              f"{entry['dl_forward_backward']['median_ms']:.1f} ms", flush=True)
     results["compile_vs_lights"] = sweep
 
     # 3. the cost of each effect --------------------------------------------------------------
@@ -532,11 +536,13 @@ def markdown(r: dict) -> str:
     lines += [f"Compile time against the number of lights ({sw['height']} x {sw['width']}, "
               "each count in a fresh process; the light loop is traced once):", "",
               "| lights | dl.shade compile fwd (s) | dl.shade compile fwd+grad (s) "
-              "| naive jit compile fwd (s) | dl.shade forward (ms) |", "|---|---|---|---|---|"]
+              "| naive jit compile fwd (s) | dl.shade forward (ms) "
+              "| dl.shade forward + gradient (ms) |", "|---|---|---|---|---|---|"]
     for s in r["compile_vs_lights"]:
         lines.append(f"| {s['lights']} | {s['dl_compile_forward_s']:.2f} | "
                      f"{s['dl_compile_forward_backward_s']:.2f} | "
-                     f"{s['naive_compile_forward_s']:.2f} | {s['dl_forward']['median_ms']:.1f} |")
+                     f"{s['naive_compile_forward_s']:.2f} | {s['dl_forward']['median_ms']:.1f} | "
+                     f"{s['dl_forward_backward']['median_ms']:.1f} |")
     lines += ["", "The cost of each effect (cumulative; \"+spot\" turns the point lights into "
               "spot lights):", "", "| effects | forward (ms) | forward + gradient (ms) |",
               "|---|---|---|"]

@@ -28,9 +28,12 @@ How it is laid out for speed (every choice measured by benchmarks/shading.py, XL
   loops, each writing a plane to memory; on tiles of ``_TILE`` samples those planes stay in
   cache (1.8 times faster at 1024 x 1024, and the peak memory of a gradient is bounded by the
   tile). Each tile's inputs reach it through the scan's carry (read through the loop index,
-  every kernel of the tile stayed scalar code), its lights on an array axis
+  every kernel of the tile stayed scalar code), each light module's lights are one array axis
   (``_stacked_light_group``), and three identities (``_rows``, ``_spread``,
   ``_dot_identity``) turn the reductions of the transpose into dots.
+* The image is computed outside JAX's partial evaluation (``_image`` is zero with the
+  derivatives; see its docstring): linearised, its light loop had its per-sample planes hoisted
+  into memory, 30 times slower per pass.
 * Lights of one module go through a ``lax.scan`` (the program does not grow with the light
   count), ``_LIGHTS_PER_PASS`` lights per iteration, with the per-light term checkpointed. The
   per-sample inputs enter each iteration through an ``optimization_barrier``: otherwise XLA
@@ -309,71 +312,48 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
 
 def _stacked_light_group(light: AbstractLight, samples: _Samples, specular: str | None,
                          with_eye: bool) -> Array:
-    """``_light_group`` for the derivative formulation (``channels=1``): the lights of a pass
-    on an array axis.
+    """``_light_group`` for reverse mode (``channels=1``): the module's lights on an array axis.
 
-    Each pass ``vmap``s one light's factors (``Att``, ``Spot``, ``lambert``, ``spec``) over
-    ``_LIGHTS_PER_PASS`` lights, ``(k, 1, *b)`` planes, and mixes them into the colour domain
-    by contractions over the light axis, ``Kd * einsum("lc,l...", I_d, Att Spot lambert)``
-    and so on. Reverse mode then works on ``(k, T)`` planes (k times fewer, larger kernels than
-    one light at a time) and the per-sample inputs reach the lights through ``_rows``, the
-    light positions and attenuation coefficients reach the samples through ``_spread``: both
-    broadcasts transpose to dots. XLA CPU runs the reductions they otherwise become (over the
-    light axis, 1.1 ms per 16384-sample tile, and over the samples) as slow library calls.
-    Measured on benchmarks/shading.py's workload: forward + gradient ~150 -> ~128 ms.
+    One light's factors (``Att``, ``Spot``, ``lambert``, ``spec``) are ``vmap``ped over all the
+    module's lights, ``(N, 1, *b)`` planes, and mixed into the colour domain by contractions
+    over the light axis, ``Kd * einsum("lc,l...", I_d, Att Spot lambert)`` and so on. The
+    backward pass then has ``(N, T)`` kernels (N times fewer than one light at a time) and no
+    loop over the lights: transposed, such a loop reads its saved values through the loop
+    index inside every kernel, which LLVM leaves scalar (16 lights: 2.2 s against 0.5 s at
+    1024 x 1024). ``_tile_samples`` shrinks the tiles as N grows. The per-sample inputs reach
+    the lights through ``_rows``, the light positions and attenuation coefficients reach the
+    samples through ``_spread``: both broadcasts transpose to dots.
     """
     plane = samples.normal[0].shape
-    k = _LIGHTS_PER_PASS
+    px = _pixels(samples, 1, with_eye)
+    n = light.count
+    lts = light
+    if isinstance(lts, PointLight | SpotLight):
+        fields = [f for f in ("position", "attenuation") if getattr(lts, f) is not None]
+        lts = eqx.tree_at(lambda lt: [getattr(lt, f) for f in fields], lts,
+                          [_spread(getattr(lts, f), (1,) + plane) for f in fields])
 
-    def chunk(lts, smp):
-        px = _pixels(smp, 1, with_eye)
-        n = jax.tree.leaves(lts)[0].shape[0]
-        if isinstance(lts, PointLight | SpotLight):
-            fields = [f for f in ("position", "attenuation") if getattr(lts, f) is not None]
-            lts = eqx.tree_at(lambda lt: [getattr(lt, f) for f in fields], lts,
-                              [_spread(getattr(lts, f), (1,) + plane) for f in fields])
+    def rows(v):
+        return None if v is None else tuple(_rows(c, n) for c in v)
 
-        def rows(v):
-            return None if v is None else tuple(_rows(c, n) for c in v)
-
-        shin = px.shininess
-        shin_axis = None if shin.ndim == 0 else 0
-        f = jax.vmap(lambda lt, nrm, pos, eye, shin: _fast.light_terms(
-            lt, nrm, pos, eye, shin, specular), in_axes=(0, 0, 0, 0, shin_axis))(
-            lts, rows(px.normal), rows(px.position), rows(px.to_eye),
-            shin if shin_axis is None else _rows(shin, n))
-        mix = functools.partial(jnp.einsum, "lc,l...->c...")
-        geometric = f.lambert if f.spot is None else f.spot * f.lambert
-        with jax.named_scope("diffuse"):
-            direct = px.kd * mix(lts.diffuse, _attenuated(f, geometric)[:, 0])
-        if f.spec is not None:
-            glossy = f.spec if f.spot is None else f.spot * f.spec
-            direct = direct + px.ks * mix(lts.specular, _attenuated(f, glossy)[:, 0])
-        if f.attenuation is None:
-            ambient = jnp.sum(lts.ambient, 0).reshape((3,) + (1,) * len(plane))
-        else:
-            ambient = mix(lts.ambient, f.attenuation[:, 0])
-        return jnp.broadcast_to(_terms.ambient(ambient, px.ka) + direct, (3,) + plane)
-
-    chunk = jax.checkpoint(chunk, prevent_cse=False)
-    full = (light.count // k) * k
-    total = None
-    if full == k:
-        total = chunk(jax.tree.map(lambda a: a[:k], light), samples)
-    elif full:
-        head = jax.tree.map(lambda a: a[:full].reshape((full // k, k) + a.shape[1:]), light)
-
-        def one_pass(carry, lts):
-            acc, smp = carry
-            smp = jax.lax.optimization_barrier(smp)
-            return (acc + chunk(lts, smp), smp), None
-
-        zero = jnp.zeros((3,) + plane, samples.normal[0].dtype)
-        total = jax.lax.scan(one_pass, (zero, samples), head)[0][0]
-    if full < light.count:
-        rest = chunk(jax.tree.map(lambda a: a[full:], light), samples)
-        total = rest if total is None else total + rest
-    return total
+    shin = px.shininess
+    shin_axis = None if shin.ndim == 0 else 0
+    f = jax.vmap(lambda lt, nrm, pos, eye, shin: _fast.light_terms(
+        lt, nrm, pos, eye, shin, specular), in_axes=(0, 0, 0, 0, shin_axis))(
+        lts, rows(px.normal), rows(px.position), rows(px.to_eye),
+        shin if shin_axis is None else _rows(shin, n))
+    mix = functools.partial(jnp.einsum, "lc,l...->c...")
+    geometric = f.lambert if f.spot is None else f.spot * f.lambert
+    with jax.named_scope("diffuse"):
+        direct = px.kd * mix(lts.diffuse, _attenuated(f, geometric)[:, 0])
+    if f.spec is not None:
+        glossy = f.spec if f.spot is None else f.spot * f.spec
+        direct = direct + px.ks * mix(lts.specular, _attenuated(f, glossy)[:, 0])
+    if f.attenuation is None:
+        ambient = jnp.sum(lts.ambient, 0).reshape((3,) + (1,) * len(plane))
+    else:
+        ambient = mix(lts.ambient, f.attenuation[:, 0])
+    return jnp.broadcast_to(_terms.ambient(ambient, px.ka) + direct, (3,) + plane)
 
 
 def _attenuated(f: _fast.LightTerms, x: Array) -> Array:
@@ -419,12 +399,20 @@ def _unbroadcast(ct: Array, shape: tuple[int, ...]) -> Array:
     return jnp.sum(ct, axes, keepdims=True).reshape(shape) if axes else ct
 
 
+def _tile_samples(scene: Scene) -> int:
+    """Samples per reverse-mode tile: ``_TILE`` up to ``_LIGHTS_PER_PASS`` lights in the largest
+    module, fewer beyond, so that a tile's ``(N, T)`` planes stay about as large (with 16 and
+    64 lights, a floor of ``_TILE / 16`` and of ``_TILE / 4`` samples measured the same)."""
+    most = max([_LIGHTS_PER_PASS] + [light.count for light in scene.lights])
+    return max(_TILE // 16, _TILE * _LIGHTS_PER_PASS // most)
+
+
 def _tiled_vjp(treedef, res: list, diff: list[int], ct: Array) -> list[Array]:
     """Cotangents of the ``diff`` leaves of ``_evaluate(*unflatten(res), 1)`` for the output
-    cotangent ``ct`` (``(3, *b)``), computed ``_TILE`` samples at a time.
+    cotangent ``ct`` (``(3, *b)``), computed ``_tile_samples(scene)`` samples at a time.
 
     An explicit scan over the tiles: each iteration takes the VJP of one tile's equation (its
-    forward quantities recomputed there, its intermediates ``(_TILE,)`` planes that stay in
+    forward quantities recomputed there, its intermediates ``(N, T)`` planes that stay in
     cache), emits the cotangents of the tile's per-sample inputs and adds those of the shared
     parameters (lights, scalars) to the carry. Every per-sample array (G-buffer, ``valid``,
     material maps) is flattened, padded with masked samples to whole tiles and cut into tiles.
@@ -436,19 +424,20 @@ def _tiled_vjp(treedef, res: list, diff: list[int], ct: Array) -> list[Array]:
     scene, gbuffer, eye, valid = treedef.unflatten(list(res))
     batch = gbuffer.shape
     samples = int(np.prod(batch))
-    if samples <= _TILE:
+    tile = _tile_samples(scene)
+    if samples <= tile:
         _, pullback = jax.vjp(
             lambda *d: _evaluate(*_with(treedef, res, diff, d), 1, True), *[res[i] for i in diff])
         return list(pullback(ct))
-    tiles = -(-samples // _TILE)
-    pad = tiles * _TILE - samples
+    tiles = -(-samples // tile)
+    pad = tiles * tile - samples
 
     def cut(x: Array) -> Array:
         trailing = x.shape[len(batch):] if x.ndim > len(batch) else x.shape[-1:]
         flat = jnp.broadcast_to(x, batch + trailing).reshape((samples,) + trailing)
         if pad:
             flat = jnp.pad(flat, [(0, pad)] + [(0, 0)] * len(trailing))
-        return flat.reshape((tiles, _TILE) + trailing)
+        return flat.reshape((tiles, tile) + trailing)
 
     # Which leaves are per-sample: their positions in ``res``.
     where = treedef.unflatten(list(range(len(res))))
@@ -458,7 +447,7 @@ def _tiled_vjp(treedef, res: list, diff: list[int], ct: Array) -> list[Array]:
     per_sample.append(where[3])
     stacked = [cut(res[i][..., None] if i == where[3] else res[i]) for i in per_sample]
     ct_tiles = jnp.moveaxis(
-        jnp.pad(ct.reshape(3, samples), [(0, 0), (0, pad)]).reshape(3, tiles, _TILE), 1, 0)
+        jnp.pad(ct.reshape(3, samples), [(0, 0), (0, pad)]).reshape(3, tiles, tile), 1, 0)
     stacked.append(ct_tiles)
     tile_diff = [i for i in diff if i in per_sample]
     shared_diff = [i for i in diff if i not in per_sample]
@@ -474,7 +463,7 @@ def _tiled_vjp(treedef, res: list, diff: list[int], ct: Array) -> list[Array]:
             leaves[i] = x[:, 0] if i == where[3] else x
         tile_ct = cur[-1]
 
-        def tile(tile_d, shared_d):
+        def one_tile(tile_d, shared_d):
             full = list(leaves)
             for i, v in zip(tile_diff, tile_d, strict=True):
                 full[i] = _dot_identity(v)
@@ -483,7 +472,7 @@ def _tiled_vjp(treedef, res: list, diff: list[int], ct: Array) -> list[Array]:
             sc, gb, e, ok = treedef.unflatten(full)
             return _evaluate(sc, gb, e, ok, 1, True)
 
-        _, pullback = jax.vjp(tile, [leaves[i] for i in tile_diff],
+        _, pullback = jax.vjp(one_tile, [leaves[i] for i in tile_diff],
                               [leaves[i] for i in shared_diff])
         t_ct, s_ct = pullback(tile_ct)
         acc = [a + b for a, b in zip(acc, s_ct, strict=True)]
@@ -493,7 +482,7 @@ def _tiled_vjp(treedef, res: list, diff: list[int], ct: Array) -> list[Array]:
     (shared_cts, _, _), tile_cts = jax.lax.scan(body, (zeros, take(0), 0), length=tiles)
     out = dict(zip(shared_diff, shared_cts, strict=True))
     for i, t in zip(tile_diff, tile_cts, strict=True):
-        full = t.reshape((tiles * _TILE,) + t.shape[2:])[:samples]
+        full = t.reshape((tiles * tile,) + t.shape[2:])[:samples]
         full = full.reshape(batch + t.shape[2:])
         out[i] = _unbroadcast(full, res[i].shape)
     return [out[i] for i in diff]
@@ -507,10 +496,28 @@ def _with(treedef, res: list, diff: list[int], values) -> tuple:
     return treedef.unflatten(full)
 
 
+def _zeros(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> Array:
+    """A ``(3, *b)`` zero image of the dtype the equation computes in, which depends (through
+    a ``where`` that is never taken) on one element of every input: under ``vmap`` it is then
+    batched whenever the derivatives are, as JAX requires of a custom JVP's outputs."""
+    leaves = [x for x in jax.tree.leaves((scene, gbuffer, eye, valid)) if eqx.is_array(x)]
+    dtype = jnp.result_type(*[x for x in leaves if eqx.is_inexact_array(x)])
+    zero = jnp.zeros((), dtype)
+    for x in leaves:
+        if x.size:
+            zero = jnp.where(False, x.reshape(-1)[0].astype(dtype), zero)
+    return jnp.broadcast_to(zero, (3,) + gbuffer.shape)
+
+
 @eqx.filter_custom_jvp
 def _image(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array) -> Array:
-    """``_evaluate`` with the fast forward pass and the derivatives of the 1-channel one."""
-    return _evaluate(scene, gbuffer, eye, valid, 3)
+    """Zero, with the derivatives of the equation: ``shade`` adds it to the image computed
+    from ``stop_gradient``-ed inputs, so that the image's own computation never meets JAX's
+    partial evaluation. Returned by this rule, it was linearised: ``jax.linearize`` / ``grad``
+    hoisted the loop-invariant per-sample planes of the light loop out of the scan into
+    ``(3, *b)`` arrays in memory, and at 16 lights one pass of the loop took 400 ms instead of
+    13 ms (1024 x 1024)."""
+    return _zeros(scene, gbuffer, eye, valid)
 
 
 @_image.def_jvp
@@ -518,7 +525,9 @@ def _image_jvp(primals, tangents):
     """Forward mode: the JVP of ``_evaluate(..., 1)`` on the whole image (one fused pass).
     Reverse mode: its transpose is the tile-by-tile VJP of the same equation (``_tiled_vjp``),
     through ``_linear.linear``; JAX would otherwise transpose the whole-image JVP."""
-    primal_out = _evaluate(*primals, 3)
+    # The primal output comes from _image itself, not from zeros computed here: a second
+    # derivative differentiates this rule, and must meet _image's derivative again.
+    primal_out = _image(*primals)
     if not _linear.AVAILABLE:
         _, tangent = eqx.filter_jvp(lambda *a: _evaluate(*a, 1), primals, tuple(tangents))
         return primal_out, tangent
@@ -559,7 +568,10 @@ def _shade(scene: Scene, gbuffer: GBuffer, eye: Array, nonfinite: str) -> Array:
         checked = eqx.branched_error_if(
             scene.global_ambient, jnp.any(bad), jnp.argmax(bad), msgs)
         scene = eqx.tree_at(lambda s: s.global_ambient, scene, checked)
-    return jnp.moveaxis(_image(scene, gbuffer, eye, valid), 0, -1)
+    args = (scene, gbuffer, eye, valid)
+    # The value from the fast forward pass, the derivatives from _image (see its docstring).
+    value = _evaluate(*jax.tree.map(jax.lax.stop_gradient, args), 3)
+    return jnp.moveaxis(value + _image(*args), 0, -1)
 
 
 def shade(

@@ -71,25 +71,26 @@ def _problem(name):
         s_, g_ = eqx.combine(unravel(x), static)
         return jnp.sum(w * dl.shade(s_, g_))
 
-    return loss, flat, int(np.prod(gbuffer["position"].shape[:-1]))
+    samples = int(np.prod(gbuffer["position"].shape[:-1]))
+    return loss, flat, samples, _shade._tile_samples(s)
 
 
-def _tile_scans(jaxpr, n_tiles):
-    """Scans over ``n_tiles`` iterations that read ``(n_tiles, TILE, ...)`` tiles."""
+def _tile_scans(jaxpr, samples, tile):
+    """Scans over the tiles of ``samples`` that read ``(n_tiles, tile, ...)`` tiles."""
+    n_tiles = -(-samples // tile)
     return [e for e in all_eqns(jaxpr) if e.primitive.name == "scan"
             and e.params["length"] == n_tiles
-            and any(tuple(getattr(v.aval, "shape", ()))[:2] == (n_tiles, TILE)
+            and any(tuple(getattr(v.aval, "shape", ()))[:2] == (n_tiles, tile)
                     for v in e.invars)]
 
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_reverse_mode_agrees_with_forward_mode_and_finite_differences(x64, small_tiles, name):
-    loss, x, samples = _problem(name)
-    n_tiles = -(-samples // TILE)
-    assert n_tiles > 1 and samples % TILE  # several tiles, the last one padded
+    loss, x, samples, tile = _problem(name)
+    assert samples > tile and samples % tile  # several tiles, the last one padded
     grad = jax.jit(jax.grad(loss))(x)
     assert bool(jnp.all(jnp.isfinite(grad)))
-    assert _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), n_tiles), "no scan over the tiles"
+    assert _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), samples, tile), "no tile scan"
 
     rng = np.random.default_rng(5)
     fwd = jax.jit(lambda x, d: jax.jvp(loss, (x,), (d,))[1])
@@ -103,15 +104,14 @@ def test_reverse_mode_agrees_with_forward_mode_and_finite_differences(x64, small
 
 
 def test_forward_mode_does_not_tile(x64, small_tiles):
-    loss, x, samples = _problem("image")
-    n_tiles = -(-samples // TILE)
+    loss, x, samples, tile = _problem("image")
     jvp_jaxpr = jax.make_jaxpr(lambda x, d: jax.jvp(loss, (x,), (d,)))(x, x)
-    assert not _tile_scans(jvp_jaxpr, n_tiles)
+    assert not _tile_scans(jvp_jaxpr, samples, tile)
     assert "linear_call" in {e.primitive.name for e in all_eqns(jvp_jaxpr)}
 
 
 def test_gradient_without_linear_call_is_the_same(x64, small_tiles, monkeypatch):
-    loss, x, _ = _problem("image")
+    loss, x, _, _ = _problem("image")
     tiled = jax.grad(loss)(x)
     monkeypatch.setattr(_linear, "AVAILABLE", False)
     jax.clear_caches()
@@ -121,7 +121,7 @@ def test_gradient_without_linear_call_is_the_same(x64, small_tiles, monkeypatch)
 
 
 def test_vmap_of_grad_and_jacrev(x64, small_tiles):
-    loss, x, _ = _problem("image")
+    loss, x, _, _ = _problem("image")
     xs = x[None] * jnp.asarray([[1.0], [0.97], [1.02]])
     batched = jax.jit(jax.vmap(jax.grad(loss)))(xs)
     for i in range(xs.shape[0]):
@@ -254,30 +254,29 @@ def test_tiled_gradient_of_broadcast_maps(x64, small_tiles, monkeypatch):
 
 def test_tile_inputs_ride_in_the_carry(small_tiles):
     """Each iteration of the reverse-mode tile scan reads its tile from the carry (sliced by
-    the iteration before), not through the loop index: the scan's carry holds ``(TILE, 3)``
-    G-buffer tiles and the ``(3, TILE)`` output cotangent."""
-    loss, x, samples = _problem("image")
-    n_tiles = -(-samples // TILE)
-    (scan,) = _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), n_tiles)
+    the iteration before), not through the loop index: the scan's carry holds ``(tile, 3)``
+    G-buffer tiles and the ``(3, tile)`` output cotangent."""
+    loss, x, samples, tile = _problem("image")
+    (scan,) = _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), samples, tile)
     consts, carry = scan.params["num_consts"], scan.params["num_carry"]
     shapes = [tuple(v.aval.shape) for v in scan.invars[consts:consts + carry]]
-    assert (TILE, 3) in shapes and (3, TILE) in shapes, shapes
+    assert (tile, 3) in shapes and (3, tile) in shapes, shapes
 
 
 def test_tile_backward_sums_over_lights_with_dots(small_tiles):
-    """In the tile scan, no per-sample plane is summed over the light axis of a pass by a
-    reduction (``_rows``: the sum is a dot; XLA CPU ran that reduction as a slow library
-    call). The "passes" case has passes of ``_LIGHTS_PER_PASS`` = 4 lights (and rests of 1);
-    its colour axes have 3 entries."""
-    assert _shade._LIGHTS_PER_PASS == 4
-    loss, x, samples = _problem("passes")
-    n_tiles = -(-samples // TILE)
-    (scan,) = _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), n_tiles)
+    """In the tile scan, no per-sample plane is summed over the light axis by a reduction
+    (``_rows``: the sum is a dot; XLA CPU ran that reduction as a slow library call), and no
+    loop runs over the lights (each module's lights are one array axis). The "passes" case has
+    modules of 9 and 5 lights; its colour axes have 3 entries."""
+    loss, x, samples, tile = _problem("passes")
+    assert tile < TILE  # tiles shrink for large light modules
+    (scan,) = _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), samples, tile)
     eqns = all_eqns(scan.params["jaxpr"].jaxpr)
     over_lights = [e for e in eqns if e.primitive.name == "reduce_sum"
                    and 0 in e.params["axes"] and len(e.invars[0].aval.shape) >= 2
-                   and e.invars[0].aval.shape[0] == 4 and e.invars[0].aval.shape[-1] == TILE]
+                   and e.invars[0].aval.shape[0] in (9, 5) and e.invars[0].aval.shape[-1] == tile]
     assert not over_lights, [str(e) for e in over_lights][:3]
-    light_dots = [e for e in eqns if e.primitive.name == "dot_general"
-                  and any(tuple(v.aval.shape)[:1] == (4,) for v in e.invars)]
-    assert light_dots
+    light_dots = {tuple(v.aval.shape)[0] for e in eqns if e.primitive.name == "dot_general"
+                  for v in e.invars if len(v.aval.shape) == 2 and v.aval.shape[-1] == tile}
+    assert {9, 5} <= light_dots, light_dots
+    assert not [e for e in eqns if e.primitive.name in ("scan", "while")]
