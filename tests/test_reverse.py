@@ -280,3 +280,27 @@ def test_tile_backward_sums_over_lights_with_dots(small_tiles):
                   for v in e.invars if len(v.aval.shape) == 2 and v.aval.shape[-1] == tile}
     assert {9, 5} <= light_dots, light_dots
     assert not [e for e in eqns if e.primitive.name in ("scan", "while")]
+
+
+def test_gradient_leaves_the_forward_light_loop_alone():
+    """``grad`` must not linearise the image's own light loop: linearised (computed inside the
+    custom JVP rule), JAX hoisted the loop's per-sample planes out of the scan into arrays fed
+    to every iteration, and at 16 lights one pass took 400 ms instead of 13 ms (1024 x 1024).
+    The forward loop over passes of ``_LIGHTS_PER_PASS`` lights is a scan of 9 // 4 = 2
+    iterations; in ``grad``'s program, as in the forward one, no per-sample array enters it as
+    a constant."""
+    assert _shade._LIGHTS_PER_PASS == 4
+    loss, x, samples, tile = _problem("passes")
+    batch = tuple(CASES["passes"]["shape"])
+
+    def light_loops(jaxpr):
+        return [e for e in all_eqns(jaxpr) if e.primitive.name == "scan"
+                and e.params["length"] == 2]
+
+    for program in (jax.make_jaxpr(loss)(x), jax.make_jaxpr(jax.grad(loss))(x)):
+        loops = light_loops(program)
+        assert loops
+        for e in loops:
+            consts = e.invars[: e.params["num_consts"]]
+            assert not [v for v in consts if tuple(v.aval.shape)[-2:] == batch], (
+                [tuple(v.aval.shape) for v in consts])
