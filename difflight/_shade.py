@@ -34,8 +34,9 @@ How it is laid out for speed (every choice measured by benchmarks/shading.py, XL
 * The image is computed outside JAX's partial evaluation (``_image`` is zero with the
   derivatives; see its docstring): linearised, its light loop had its per-sample planes hoisted
   into memory, 30 times slower per pass.
-* Lights of one module go through a ``lax.scan`` (the program does not grow with the light
-  count), ``_LIGHTS_PER_PASS`` lights per iteration, with the per-light term checkpointed. The
+* In the forward pass and in forward mode, the lights of one module go through a ``lax.scan``
+  (the program does not grow with the light count; in reverse mode they are one ``vmap``ped
+  axis), ``_LIGHTS_PER_PASS`` lights per iteration, with the per-light term checkpointed. The
   per-sample inputs enter each iteration through an ``optimization_barrier``: otherwise XLA
   hoists the loop-invariant normalisations out of the loop and writes them to memory as
   ``(3, *b)`` arrays, which made 16 lights cost 9 times 4 (benchmarks/shading.py).
