@@ -245,9 +245,10 @@ def _light_group(light: AbstractLight, samples: _Samples, channels: int, specula
     builds its :class:`_Pixels` from ``samples`` itself (see ``_pixels``); ``samples`` rides in
     the carry behind an ``optimization_barrier`` so XLA cannot hoist that work out of the loop.
 
-    The per-light term is ``jax.checkpoint``-ed: a backward pass recomputes it light by light
-    instead of saving ``N`` copies of every per-pixel intermediate. The running sum stays
-    outside (it is linear: nothing of it needs saving).
+    Used by the forward pass and forward mode; reverse mode uses ``_stacked_light_group``, and
+    only the fallback without ``_linear`` transposes this loop. For that backward pass the
+    per-light term is ``jax.checkpoint``-ed (recomputed light by light instead of saving ``N``
+    copies of every per-pixel intermediate); the running sum is linear and stays outside.
     """
     shape = (3,) + samples.normal[0].shape
     nb = len(shape) - 1
