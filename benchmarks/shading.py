@@ -11,7 +11,9 @@ albedo), ks, shininess and emissive; float32 on the CPU. Measured:
    (maps included) of a weighted sum of the image, for the three implementations (the NumPy
    one has no gradient); the three images and the two sets of gradients must agree, or the
    script fails; the memory-traffic floor (bytes each pixel must move / measured copy
-   bandwidth);
+   bandwidth). ``dl.shade`` is jitted with ``dl.compiler_options()``, as the README says to;
+   the naive jit is measured as a user writes it (default options) and, in a row of its own,
+   with the same options, so that what the options alone buy shows;
 2. compile time, forward and forward + gradient time against the number of lights (1, 4, 16,
    64);
 3. the cost of each effect: diffuse only, + Blinn-Phong, + attenuation, + spot cone, + fog;
@@ -137,7 +139,11 @@ def dl_functions():
         normal, position = geometry
         return jnp.sum(weight * dl.shade(scene, dl.GBuffer(normal, position, albedo=albedo)))
 
-    return jax.jit(forward), jax.jit(jax.value_and_grad(loss))
+    # As the README tells users to jit code that calls dl.shade: with difflight's compile
+    # options (512-bit vectors on CPU; dl.shade applies them itself when called eagerly).
+    opts = dl.compiler_options()
+    return (jax.jit(forward, compiler_options=opts),
+            jax.jit(jax.value_and_grad(loss), compiler_options=opts))
 
 
 def dl_args(x, weight, effects=WORKLOAD):
@@ -149,11 +155,15 @@ DIFF_KEYS = ("albedo", "ka", "ks", "shininess", "emissive", "light_position", "a
              "diffuse", "specular", "attenuation", "global_ambient")
 
 
-def naive_functions():
+def naive_functions(compiler_options=None):
+    """The naive jit as a user writes it (default compile options), or with ``compiler_options``
+    (the same as dl.shade's, to show what the options alone are worth)."""
     def loss(params, fixed, weight):
         return jnp.sum(weight * _baselines.broadcast_shade({**params, **fixed}))
 
-    return jax.jit(_baselines.broadcast_shade), jax.jit(jax.value_and_grad(loss))
+    opts = compiler_options or {}
+    return (jax.jit(_baselines.broadcast_shade, compiler_options=opts),
+            jax.jit(jax.value_and_grad(loss), compiler_options=opts))
 
 
 def naive_args(x, weight):
@@ -396,6 +406,13 @@ def main(argv=None) -> int:
     exe_fb, impl_fb = measure(nfb, n_fbargs, max(3, reps // 2))
     naive_grad = exe_fb(*n_fbargs)[1]
     impl["naive_jit"] = {"forward": impl_fwd, "forward_backward": impl_fb}
+    if dl.compiler_options():
+        nf, nfb = naive_functions(dl.compiler_options())
+        exe, impl_fwd = measure(nf, n_fargs, reps)
+        images["naive_jit_tuned"] = exe(*n_fargs)
+        impl_fb = measure(nfb, n_fbargs, max(3, reps // 2))[1]
+        impl["naive_jit_tuned"] = {"forward": impl_fwd, "forward_backward": impl_fb,
+                                   "compiler_options": dl.compiler_options()}
     df, dfb = dl_functions()
     d_fargs, d_fbargs = dl_args(x, weight)
     exe, impl_fwd = measure(df, d_fargs, reps)
@@ -503,7 +520,8 @@ def markdown(r: dict) -> str:
         "|---|---|---|---|---|",
     ]
     names = {"numpy": "plain NumPy", "naive_jit": "naive broadcast `jax.jit`",
-             "dl.shade": "`dl.shade`"}
+             "naive_jit_tuned": "naive broadcast `jax.jit`, `dl.compiler_options()`",
+             "dl.shade": "`dl.shade` (jit with `dl.compiler_options()`)"}
     for key, entry in impl.items():
         comp = " / ".join(f"{entry[k]['compile_s']:.1f}" for k in ("forward", "forward_backward")
                           if k in entry and "compile_s" in entry[k]) or "-"

@@ -3,6 +3,7 @@
 from . import scenes as scenes
 from ._camera import Camera as Camera
 from ._camera import look_at as look_at
+from ._compile import compiler_options as compiler_options
 from ._fog import LinearFog as LinearFog
 from ._gbuffer import GBuffer as GBuffer
 from ._lights import AbstractLight as AbstractLight

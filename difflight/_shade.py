@@ -55,6 +55,7 @@ from jaxtyping import Array, Float
 
 from . import _fast, _linear, _terms
 from ._checks import as_float, is_concrete
+from ._compile import top_level_jit
 from ._gbuffer import GBuffer
 from ._lights import AbstractLight, PointLight, SpotLight, _column
 from ._scene import Scene
@@ -551,7 +552,7 @@ def _image_jvp(primals, tangents):
     return primal_out, tangent
 
 
-@eqx.filter_jit
+@top_level_jit
 def _shade(scene: Scene, gbuffer: GBuffer, eye: Array, nonfinite: str) -> Array:
     batch = gbuffer.shape
     valid = jnp.ones(batch, bool) if gbuffer.mask is None else gbuffer.mask
@@ -600,7 +601,9 @@ def shade(
 
     Everything is traced through ``equinox.filter_jit``: the scene's structure (light types and
     counts of modules, fog or not, specular model, attenuation or not) selects the program; its
-    array leaves are the differentiable inputs.
+    array leaves are the differentiable inputs. Called outside any transformation, that program
+    is compiled with :func:`difflight.compiler_options`; inside your own ``jax.jit``, pass
+    ``compiler_options=difflight.compiler_options()`` to it for the same code.
     """
     if not isinstance(scene, Scene):
         raise TypeError(f"shade: scene must be a Scene, got {type(scene).__name__}")

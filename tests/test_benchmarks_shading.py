@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import difflight as dl
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "shading.py"
 
 
@@ -26,8 +28,12 @@ def test_shading_benchmark_quick(tmp_path):
     assert results["quick"] is True
     assert results["agreement"]["agree"], results["agreement"]["disagreements"]
     impl = results["implementations"]
-    assert set(impl) == {"numpy", "naive_jit", "dl.shade"}
-    for name in ("naive_jit", "dl.shade"):
+    # the naive jit also runs with dl.shade's compile options where there are any
+    tuned = {"naive_jit_tuned"} if dl.compiler_options() else set()
+    assert set(impl) == {"numpy", "naive_jit", "dl.shade"} | tuned
+    assert set(results["agreement"]["image_max_abs_diff_over_max"]) == (
+        {"naive_jit", "dl.shade"} | tuned)
+    for name in ("naive_jit", "dl.shade", *tuned):
         for key in ("forward", "forward_backward"):
             entry = impl[name][key]
             assert entry["median_ms"] > 0 and entry["compile_s"] > 0 and entry["repeats"] >= 3
@@ -43,7 +49,8 @@ def test_shading_benchmark_quick(tmp_path):
     assert machine["cores"] >= 1 and machine["cpu_model"] and machine["jax"]
 
     # the markdown table has one row per implementation plus the floor
-    assert "| `dl.shade` |" in table and "| plain NumPy |" in table
+    assert "| `dl.shade` (jit with `dl.compiler_options()`) |" in table
+    assert "| plain NumPy |" in table
     assert "memory-traffic floor" in table and machine["cpu_model"] in table
 
 
