@@ -13,7 +13,9 @@ what differs is what XLA on CPU makes of them:
   six times faster (benchmarks/shading.py).
 
 Scalar terms that need no vector maths (``lambert``, ``attenuation``, ``spotlight_effect``,
-``fog_factor``, ``ambient``) are reused from ``_terms`` as they are. The vector parts follow the
+``fog_factor``, ``ambient``) are reused from ``_terms`` as they are, the spot falloff with
+``fast_pow`` for its power (with ``jnp.power``, the spot forward pass at 1024 x 1024 took 38 ms
+instead of 16). The vector parts follow the
 conventions of ``_numerics`` exactly: a vector whose squared norm is below the dtype's smallest
 normal number is the zero vector (unit vector 0, gradient 0), with the JVP of
 ``_numerics.normalize_with_norm``; the specular terms follow ``_terms.phong`` and
@@ -188,7 +190,7 @@ def _incident(light: AbstractLight, position: Vec) -> tuple[Vec, Array | None, A
         axis, _ = unit_and_norm(tuple(light.direction[i] for i in range(3)))
         cos_alpha = -dot3(axis, to_light)
         spot = _terms.spotlight_effect(
-            cos_alpha, light.inner_angle, light.outer_angle, light.falloff)
+            cos_alpha, light.inner_angle, light.outer_angle, light.falloff, power=fast_pow)
     return to_light, att, spot
 
 

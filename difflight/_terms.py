@@ -9,6 +9,8 @@ profile (and a jaxpr's ``name_stack``) reads like the equation.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,6 +112,8 @@ def spotlight_effect(
     inner_angle: Array,
     outer_angle: Array,
     falloff: Array,
+    *,
+    power: Callable[[Array, Array], Array] = safe_pow,
 ) -> Float[Array, "1 *b"]:
     """Spotlight effect ``((cos a - cos Phi) / (cos Theta - cos Phi))^P``, clamped to [0, 1].
 
@@ -123,6 +127,8 @@ def spotlight_effect(
     The ratio is only formed strictly inside the band ``0 < cos a - cos Phi < cos Theta -
     cos Phi`` (double ``where``), so a clamped sample never meets the division or its derivative;
     as for fog, ``cos Theta - cos Phi`` below ``sqrt(tiny)`` counts as zero width.
+    ``power`` computes ``x^P`` with ``safe_pow``'s conventions (``_fast`` passes its
+    ``fast_pow``, the same function in ``exp``/``log`` form).
     """
     with jax.named_scope("spotlight_effect"):
         cos_inner = jnp.cos(inner_angle)
@@ -132,9 +138,9 @@ def spotlight_effect(
         wide = width > _min_width(width)
         band = wide & (above > 0) & (above < width)
         t = above / jnp.where(band, width, 1)
-        power = safe_pow(jnp.where(band, t, 1), falloff)
+        value = power(jnp.where(band, t, 1), falloff)
         lit = jnp.where(wide, above >= width, above >= 0)
-        return jnp.where(band, power, lit.astype(power.dtype))
+        return jnp.where(band, value, lit.astype(value.dtype))
 
 
 def fog_factor(eye_distance: Float[Array, "1 *b"], near: Array, far: Array) -> Float[Array, "1 *b"]:

@@ -582,6 +582,25 @@ def test_no_pow_without_specular(small_gbuffer):
         assert _has_power(all_primitives(_jaxpr(shiny, small_gbuffer))), model
 
 
+def test_no_scalar_pow_in_any_program(small_gbuffer):
+    """Every power (specular ``n_s``, spot falloff ``P``) is ``exp(p log x)``: XLA CPU compiles
+    ``lax.pow`` to one scalar ``powf`` call per element (the spot forward pass at 1024 x 1024
+    with 4 lights took 38 ms with it, 16 ms without). Value, forward mode and reverse mode."""
+    lights = [spot([0, 0, 0.0], [0, 0, -1.0], 0.2, 0.4, 2.0),
+              point([0, 0, 0.0], attenuation=np.array([1.0, 0.1, 0]))]
+    for model in ("blinn", "phong"):
+        scene = _scene(lights, model, FOG)
+        params, static = eqx.partition(scene, eqx.is_inexact_array)
+
+        def loss(p, static=static):
+            return jnp.sum(dl.shade(eqx.combine(p, static), small_gbuffer))
+
+        for jaxpr in (_jaxpr(scene, small_gbuffer), jax.make_jaxpr(jax.grad(loss))(params),
+                      jax.make_jaxpr(lambda p: jax.jvp(loss, (p,), (p,)))(params)):
+            prims = all_primitives(jaxpr)
+            assert "pow" not in prims and {"exp", "log"} <= prims, model
+
+
 def test_no_cos_without_spot_lights(small_gbuffer):
     base = [directional([0, 0, -1.0]), point([0, 0, 0.0], attenuation=np.array([1.0, 0.1, 0]))]
     for model in ("blinn", "phong", None):
