@@ -170,7 +170,23 @@ class LightTerms(NamedTuple):
     spec: Array | None
 
 
-def _incident(light: AbstractLight, position: Vec) -> tuple[Vec, Array | None, Array | None]:
+class Cone(NamedTuple):
+    """A spot light's cone as the per-pixel maths reads it: the unit axis (a plane-vector) and
+    the cosines of the half-angles Theta and Phi (each a scalar or a plane)."""
+
+    axis: Vec
+    cos_inner: Array
+    cos_outer: Array
+
+
+def spot_cone(light: SpotLight) -> Cone:
+    """The :class:`Cone` of a spot light's fields (any leading shape: one light or a module)."""
+    axis, _ = unit_and_norm(tuple(light.direction[..., i] for i in range(3)))
+    return Cone(axis, jnp.cos(light.inner_angle), jnp.cos(light.outer_angle))
+
+
+def _incident(light: AbstractLight, position: Vec, cone: Cone | None = None
+              ) -> tuple[Vec, Array | None, Array | None]:
     """``(L, Att, Spot)`` for ONE light (fields without the light axis), as planes."""
     if isinstance(light, DirectionalLight):
         (dx, dy, dz), _ = unit_and_norm(tuple(light.direction[i] for i in range(3)))
@@ -187,15 +203,16 @@ def _incident(light: AbstractLight, position: Vec) -> tuple[Vec, Array | None, A
         att = _terms.attenuation(distance, light.attenuation)
     spot = None
     if isinstance(light, SpotLight):
-        axis, _ = unit_and_norm(tuple(light.direction[i] for i in range(3)))
-        cos_alpha = -dot3(axis, to_light)
-        spot = _terms.spotlight_effect(
-            cos_alpha, light.inner_angle, light.outer_angle, light.falloff, power=fast_pow)
+        if cone is None:
+            cone = spot_cone(light)
+        cos_alpha = -dot3(cone.axis, to_light)
+        spot = _terms.spot_cone(cos_alpha, cone.cos_inner, cone.cos_outer, light.falloff,
+                                power=fast_pow)
     return to_light, att, spot
 
 
 def light_terms(light: AbstractLight, normal: Vec, position: Vec, to_eye: Vec | None,
-                shininess: Array, specular: str | None) -> LightTerms:
+                shininess: Array, specular: str | None, cone: Cone | None = None) -> LightTerms:
     """The per-pixel factors of ONE light (its fields without the light axis).
 
     Args:
@@ -205,8 +222,10 @@ def light_terms(light: AbstractLight, normal: Vec, position: Vec, to_eye: Vec | 
         to_eye: unit vectors towards the eye, planes; ``None`` when ``specular`` is ``None``.
         shininess: ``n_s``, a plane or a scalar.
         specular: ``"blinn"``, ``"phong"`` or ``None``.
+        cone: a spot light's :class:`Cone`, when the caller has it already (``None``: from
+            the light's fields).
     """
-    to_light, att, spot = _incident(light, position)
+    to_light, att, spot = _incident(light, position, cone)
     n_dot_l = dot3(normal, to_light)
     lambert = _terms.lambert(n_dot_l)
     spec = None

@@ -324,27 +324,36 @@ def _stacked_light_group(light: AbstractLight, samples: _Samples, specular: str 
     loop over the lights: transposed, such a loop reads its saved values through the loop
     index inside every kernel, which LLVM leaves scalar (16 lights: 2.2 s against 0.5 s at
     1024 x 1024). ``_tile_samples`` shrinks the tiles as N grows. The per-sample inputs reach
-    the lights through ``_rows``, the light positions and attenuation coefficients reach the
+    the lights through ``_rows``; the light positions, attenuation coefficients, spot falloffs
+    and spot cones (``_fast.Cone``: axis and cosines, computed per light first) reach the
     samples through ``_spread``: both broadcasts transpose to dots.
     """
     plane = samples.normal[0].shape
     px = _pixels(samples, 1, with_eye)
     n = light.count
     lts = light
+    cone = None
     if isinstance(lts, PointLight | SpotLight):
-        fields = [f for f in ("position", "attenuation") if getattr(lts, f) is not None]
+        spread = functools.partial(_spread, plane=(1,) + plane)
+        fields = [f for f in ("position", "attenuation", "falloff")
+                  if getattr(lts, f, None) is not None]
+        if isinstance(lts, SpotLight):
+            # The cone's axis and cosines per light, then spread like the other fields: taken
+            # inside the vmap, their cotangents were sums over the samples (a slow reduction
+            # per light field, 220 us per tile each).
+            cone = jax.tree.map(spread, _fast.spot_cone(lts))
         lts = eqx.tree_at(lambda lt: [getattr(lt, f) for f in fields], lts,
-                          [_spread(getattr(lts, f), (1,) + plane) for f in fields])
+                          [spread(getattr(lts, f)) for f in fields])
 
     def rows(v):
         return None if v is None else tuple(_rows(c, n) for c in v)
 
     shin = px.shininess
     shin_axis = None if shin.ndim == 0 else 0
-    f = jax.vmap(lambda lt, nrm, pos, eye, shin: _fast.light_terms(
-        lt, nrm, pos, eye, shin, specular), in_axes=(0, 0, 0, 0, shin_axis))(
+    f = jax.vmap(lambda lt, nrm, pos, eye, shin, cone: _fast.light_terms(
+        lt, nrm, pos, eye, shin, specular, cone), in_axes=(0, 0, 0, 0, shin_axis, 0))(
         lts, rows(px.normal), rows(px.position), rows(px.to_eye),
-        shin if shin_axis is None else _rows(shin, n))
+        shin if shin_axis is None else _rows(shin, n), cone)
     mix = functools.partial(jnp.einsum, "lc,l...->c...")
     geometric = f.lambert if f.spot is None else f.spot * f.lambert
     with jax.named_scope("diffuse"):

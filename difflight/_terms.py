@@ -25,6 +25,7 @@ __all__ = [
     "blinn_phong",
     "attenuation",
     "spotlight_effect",
+    "spot_cone",
     "fog_factor",
     "apply_fog",
 ]
@@ -131,8 +132,21 @@ def spotlight_effect(
     ``fast_pow``, the same function in ``exp``/``log`` form).
     """
     with jax.named_scope("spotlight_effect"):
-        cos_inner = jnp.cos(inner_angle)
-        cos_outer = jnp.cos(outer_angle)
+        return spot_cone(cos_alpha, jnp.cos(inner_angle), jnp.cos(outer_angle), falloff,
+                         power=power)
+
+
+def spot_cone(
+    cos_alpha: Float[Array, "1 *b"],
+    cos_inner: Array,
+    cos_outer: Array,
+    falloff: Array,
+    *,
+    power: Callable[[Array, Array], Array] = safe_pow,
+) -> Float[Array, "1 *b"]:
+    """:func:`spotlight_effect` from the cosines of the half-angles, ``cos Theta`` and
+    ``cos Phi`` (same conventions)."""
+    with jax.named_scope("spotlight_effect"):
         width = cos_inner - cos_outer
         above = cos_alpha - cos_outer
         wide = width > _min_width(width)

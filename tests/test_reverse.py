@@ -282,6 +282,21 @@ def test_tile_backward_sums_over_lights_with_dots(small_tiles):
     assert not [e for e in eqns if e.primitive.name in ("scan", "while")]
 
 
+def test_tile_backward_sums_light_fields_over_samples_with_dots(small_tiles):
+    """No light field's per-sample cotangent is summed over the tile by a reduction: positions,
+    attenuation, falloff and the spot cone (axis, cosines) reach the samples through
+    ``_spread``, whose transpose is a dot (taken inside the vmap, the spot fields were five
+    reductions per tile, XLA CPU's slowest kernels there). "passes": 9 point, 5 spot lights."""
+    loss, x, samples, tile = _problem("passes")
+    (scan,) = _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), samples, tile)
+    eqns = all_eqns(scan.params["jaxpr"].jaxpr)
+    over_samples = [e for e in eqns if e.primitive.name == "reduce_sum"
+                    and e.invars[0].aval.shape and e.invars[0].aval.shape[0] in (9, 5)
+                    and e.invars[0].aval.shape[-1] == tile
+                    and len(e.invars[0].aval.shape) - 1 in e.params["axes"]]
+    assert not over_samples, [str(e) for e in over_samples][:3]
+
+
 def test_gradient_leaves_the_forward_light_loop_alone():
     """``grad`` must not linearise the image's own light loop: linearised (computed inside the
     custom JVP rule), JAX hoisted the loop's per-sample planes out of the scan into arrays fed
