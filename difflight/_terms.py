@@ -113,8 +113,6 @@ def spotlight_effect(
     inner_angle: Array,
     outer_angle: Array,
     falloff: Array,
-    *,
-    power: Callable[[Array, Array], Array] = safe_pow,
 ) -> Float[Array, "1 *b"]:
     """Spotlight effect ``((cos a - cos Phi) / (cos Theta - cos Phi))^P``, clamped to [0, 1].
 
@@ -128,12 +126,9 @@ def spotlight_effect(
     The ratio is only formed strictly inside the band ``0 < cos a - cos Phi < cos Theta -
     cos Phi`` (double ``where``), so a clamped sample never meets the division or its derivative;
     as for fog, ``cos Theta - cos Phi`` below ``sqrt(tiny)`` counts as zero width.
-    ``power`` computes ``x^P`` with ``safe_pow``'s conventions (``_fast`` passes its
-    ``fast_pow``, the same function in ``exp``/``log`` form).
     """
     with jax.named_scope("spotlight_effect"):
-        return spot_cone(cos_alpha, jnp.cos(inner_angle), jnp.cos(outer_angle), falloff,
-                         power=power)
+        return spot_cone(cos_alpha, jnp.cos(inner_angle), jnp.cos(outer_angle), falloff)
 
 
 def spot_cone(
@@ -145,7 +140,8 @@ def spot_cone(
     power: Callable[[Array, Array], Array] = safe_pow,
 ) -> Float[Array, "1 *b"]:
     """:func:`spotlight_effect` from the cosines of the half-angles, ``cos Theta`` and
-    ``cos Phi`` (same conventions)."""
+    ``cos Phi`` (same conventions). ``power`` computes ``x^P`` with ``safe_pow``'s conventions
+    (``_fast`` passes its ``fast_pow``, the same function in ``exp``/``log`` form)."""
     with jax.named_scope("spotlight_effect"):
         width = cos_inner - cos_outer
         above = cos_alpha - cos_outer
