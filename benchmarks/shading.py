@@ -1,6 +1,6 @@
 """Shading throughput: ``dl.shade`` against plain NumPy and a naive ``jax.jit``, in one process.
 
-    .venv/bin/python benchmarks/shading.py            # full run (about 5 minutes on 2 cores)
+    .venv/bin/python benchmarks/shading.py            # full run (2-3 minutes on 2 cores)
     .venv/bin/python benchmarks/shading.py --quick    # tiny sizes, a few seconds (the test)
 
 The workload (issue 5): a 1024 x 1024 G-buffer (a sphere in front of a wall, every pixel
