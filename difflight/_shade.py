@@ -398,8 +398,18 @@ def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels
 
     if scene.fog is None:
         return jnp.where(valid, local, 0)
-    fog_color = _column(jnp.broadcast_to(scene.fog.color, (3,)), nb)
-    s = _terms.fog_factor(px.eye_distance, scene.fog.near, scene.fog.far)
+    fog_color = jnp.broadcast_to(scene.fog.color, (3,))
+    near, far = scene.fog.near, scene.fog.far
+    if stacked:
+        # As for the lights: the fog's parameters reach the samples through _spread, and S the
+        # three channels through _rows, so that their cotangents are dots, not reductions
+        # over the tile or over the channels (the latter was 350 us per 16384-sample tile).
+        fog_color, near, far = (_spread(x, batch) for x in (fog_color, near, far))
+        s = _terms.fog_factor(px.eye_distance, near, far)
+        s = _rows(s.reshape(batch), 3)
+    else:
+        fog_color = _column(fog_color, nb)
+        s = _terms.fog_factor(px.eye_distance, near, far)
     return jnp.where(valid, _terms.apply_fog(s, local, fog_color), fog_color)
 
 

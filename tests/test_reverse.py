@@ -55,8 +55,8 @@ CASES = {
 }
 
 
-def _problem(name):
-    case = dict(CASES[name])
+def _problem(name, **overrides):
+    case = dict(CASES[name], **overrides)
     seed, flatten = case.pop("seed"), case.pop("flatten", False)
     scene, gbuffer = ref.random_case(seed, **case)
     if flatten:  # a (V,) batch, like mesh vertices (the material here has no maps)
@@ -295,6 +295,24 @@ def test_tile_backward_sums_light_fields_over_samples_with_dots(small_tiles):
                     and e.invars[0].aval.shape[-1] == tile
                     and len(e.invars[0].aval.shape) - 1 in e.params["axes"]]
     assert not over_samples, [str(e) for e in over_samples][:3]
+
+
+def test_tile_backward_sums_the_fog_factor_over_channels_with_a_dot(small_tiles):
+    """The fog factor ``S`` (one per sample) meets the three channels through ``_rows``: its
+    cotangent is a dot over the channel axis, not a reduction (350 us per 16384-sample tile,
+    a tenth of the tile's backward); the fog's parameters come through ``_spread``. Fog adds
+    no reduction over the channels or the samples to the tile scan."""
+    def reductions(fog):
+        loss, x, samples, tile = _problem("image", fog=fog)
+        (scan,) = _tile_scans(jax.make_jaxpr(jax.grad(loss))(x), samples, tile)
+        shapes = [(tuple(e.invars[0].aval.shape), tuple(e.params["axes"]))
+                  for e in all_eqns(scan.params["jaxpr"].jaxpr)
+                  if e.primitive.name == "reduce_sum"]
+        # over the tile or over the channels (sums over axes of size 1 are reshapes)
+        return sorted((shape, axes) for shape, axes in shapes if shape and shape[-1] == tile
+                      and any(shape[a] > 1 for a in axes))
+
+    assert reductions(True) == reductions(False)
 
 
 def test_gradient_leaves_the_forward_light_loop_alone():
