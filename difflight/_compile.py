@@ -49,11 +49,15 @@ def compiler_options() -> dict[str, object]:
     return dict(_accepted())
 
 
+try:  # jax._src: JAX has no public way to ask whether a trace (jit, grad, vmap) is active
+    from jax._src.core import trace_state_clean as _trace_state_clean
+except ImportError:  # then shade never uses the options (tests/test_compile.py fails loudly)
+    _trace_state_clean = None
+
+
 def _under_transformation() -> bool:
-    # jax._src: JAX has no public way to ask whether a trace (jit, grad, vmap, ...) is active.
-    # tests/test_compile.py fails if this moves.
-    from jax._src import core
-    return not core.trace_state_clean()
+    """True inside ``jit``/``grad``/``vmap``/... tracing (or when that cannot be told)."""
+    return _trace_state_clean is None or not _trace_state_clean()
 
 
 def top_level_jit(fun: Callable) -> Callable:
@@ -70,7 +74,12 @@ def top_level_jit(fun: Callable) -> Callable:
             return plain(*args, **kwargs)
         if tuned is None:
             options = compiler_options()
-            tuned = eqx.filter_jit(fun, compiler_options=options) if options else plain
+            tuned = plain
+            if options:
+                try:  # an undocumented pass-through of filter_jit to jax.jit
+                    tuned = eqx.filter_jit(fun, compiler_options=options)
+                except TypeError:
+                    pass
         return tuned(*args, **kwargs)
 
     call.plain = plain

@@ -114,3 +114,20 @@ def test_shade_at_top_level_matches_shade_inside_jit():
     eager = dl.shade(s, g)
     inside = jax.jit(dl.shade)(s, g)
     np.testing.assert_allclose(np.asarray(eager), np.asarray(inside), rtol=1e-5, atol=1e-6)
+
+
+def test_top_level_jit_falls_back_when_filter_jit_rejects_the_options(monkeypatch):
+    """``compiler_options`` reaches ``jax.jit`` through an undocumented pass-through of
+    ``equinox.filter_jit``; should equinox ever reject it, the plain jit runs instead."""
+    real = eqx.filter_jit
+
+    def strict(fun, **kwargs):
+        if kwargs:
+            raise TypeError("unexpected keyword argument 'compiler_options'")
+        return real(fun)
+
+    monkeypatch.setattr(_compile.eqx, "filter_jit", strict)
+    monkeypatch.setattr(_compile, "compiler_options",
+                        lambda: {"xla_cpu_prefer_vector_width": 512})
+    f = _compile.top_level_jit(lambda x: x * 3.0)
+    np.testing.assert_allclose(np.asarray(f(jnp.arange(3.0))), [0.0, 3.0, 6.0])
