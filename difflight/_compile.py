@@ -82,5 +82,4 @@ def top_level_jit(fun: Callable) -> Callable:
                     pass
         return tuned(*args, **kwargs)
 
-    call.plain = plain
     return call
