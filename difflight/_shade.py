@@ -405,11 +405,11 @@ def _evaluate(scene: Scene, gbuffer: GBuffer, eye: Array, valid: Array, channels
         # three channels through _rows, so that their cotangents are dots, not reductions
         # over the tile or over the channels (the latter was 350 us per 16384-sample tile).
         fog_color, near, far = (_spread(x, batch) for x in (fog_color, near, far))
-        s = _terms.fog_factor(px.eye_distance, near, far)
-        s = _rows(s.reshape(batch), 3)
     else:
         fog_color = _column(fog_color, nb)
-        s = _terms.fog_factor(px.eye_distance, near, far)
+    s = _terms.fog_factor(px.eye_distance, near, far)
+    if stacked:
+        s = _rows(s.reshape(batch), 3)
     return jnp.where(valid, _terms.apply_fog(s, local, fog_color), fog_color)
 
 
