@@ -44,6 +44,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import shading  # noqa: E402
 
+import difflight as dl  # noqa: E402
+
 TINY = float(np.finfo(np.float32).tiny)
 
 
@@ -328,7 +330,9 @@ def main(argv=None) -> int:
                 ("stacked_hand_backward", functools.partial(
                     stacked_hand_backward, tile=min(16384, size * size))))
     for name, fn in variants:
-        exe, seconds = shading.compiled(jax.jit(fn), args)
+        # The same XLA options as dl.shade's (benchmarks/shading.py jits it with them).
+        exe, seconds = shading.compiled(
+            jax.jit(fn, compiler_options=dl.compiler_options()), args)
         times = shading.summary(shading.run_times(lambda exe=exe: exe(*args), reps))
         (g_ka, g_kd, g_ks, g_ns, _), sums, _ = exe(*args)
         sums = np.asarray(sums)
