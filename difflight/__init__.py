@@ -12,6 +12,8 @@ from ._lights import PointLight as PointLight
 from ._lights import SpotLight as SpotLight
 from ._material import Material as Material
 from ._scene import Scene as Scene
+from ._shade import check_scene as check_scene
+from ._shade import precision as precision
 from ._shade import shade as shade
 
 __version__ = "0.1.0"

@@ -6,7 +6,7 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_float, check_finite, check_last_axis, is_concrete
+from ._checks import Rule, as_float, check_last_axis, check_rules, is_concrete
 
 __all__ = ["LinearFog"]
 
@@ -31,16 +31,24 @@ class LinearFog(eqx.Module):
         if self.color.ndim > 1:
             raise ValueError(f"LinearFog.color: expected a scalar or (3,), got {self.color.shape}")
         check_last_axis(self.color, "LinearFog.color", (3,), "a scalar or an RGB triple (3,)")
-        check_finite(self.color, "LinearFog.color")
         self.near = as_float(near, "LinearFog.near")
         self.far = as_float(far, "LinearFog.far")
         for name, v in (("near", self.near), ("far", self.far)):
             if v.ndim != 0:
                 raise ValueError(f"LinearFog.{name}: expected a scalar, got shape {v.shape}")
-            check_finite(v, f"LinearFog.{name}")
+        check_rules(self._rules()[:3])
         # Compared as given (float64), before rounding: near and far 1e-9 apart are valid even
         # though float32 stores them equal (shade then treats the ramp as a step).
         if is_concrete(near) and is_concrete(far) and is_concrete(self.near):
             n64, f64 = np.float64(np.asarray(near)), np.float64(np.asarray(far))
             if not f64 > n64:
-                raise ValueError(f"LinearFog.far: must be > near, got near={n64!r}, far={f64!r}")
+                raise ValueError(f"LinearFog.far: must be > near, got near={float(n64)!r}, "
+                                 f"far={float(f64)!r}")
+
+    def _rules(self) -> list[Rule]:
+        """The colour is finite and ``>= 0``, near and far finite, ``near <= far`` as stored
+        (the constructor also requires ``far > near`` as given, before rounding)."""
+        return [Rule("nonnegative", "LinearFog.color", self.color),
+                Rule("finite", "LinearFog.near", self.near),
+                Rule("finite", "LinearFog.far", self.far),
+                Rule("at_most", "LinearFog.near", self.near, self.far, "far")]

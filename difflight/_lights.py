@@ -20,13 +20,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _terms
-from ._checks import (
-    as_float,
-    broadcast_lights,
-    check_finite,
-    check_nonnegative,
-    is_concrete,
-)
+from ._checks import Rule, as_float, broadcast_lights, check_rules
 from ._numerics import dot, normalize_with_norm, safe_normalize
 
 __all__ = ["AbstractLight", "PointLight", "DirectionalLight", "SpotLight", "Incident"]
@@ -54,32 +48,19 @@ def _vectors(x, owner: str, name: str) -> Array:
     arr = as_float(x, f"{owner}.{name}")
     if arr.ndim not in (1, 2) or arr.shape[-1] != 3:
         raise ValueError(f"{owner}.{name}: expected shape (3,) or (N, 3), got {tuple(arr.shape)}")
-    check_finite(arr, f"{owner}.{name}")
-    return arr
-
-
-def _directions(x, owner: str, name: str) -> Array:
-    arr = _vectors(x, owner, name)
-    if is_concrete(arr) and np.any(np.linalg.norm(np.asarray(arr), axis=-1) == 0):
-        raise ValueError(f"{owner}.{name}: must be non-zero vectors, got a zero vector")
     return arr
 
 
 def _colours(owner: str, n: int, **colours) -> tuple[Array, ...]:
-    out = []
-    for name, value in colours.items():
-        arr = broadcast_lights(as_float(value, f"{owner}.{name}"), n, (3,), f"{owner}.{name}")
-        check_finite(arr, f"{owner}.{name}")
-        out.append(arr)
-    return tuple(out)
+    return tuple(broadcast_lights(as_float(value, f"{owner}.{name}"), n, (3,), f"{owner}.{name}")
+                 for name, value in colours.items())
 
 
 def _attenuation(value, owner: str, n: int) -> Array | None:
     if value is None:
         return None
-    arr = broadcast_lights(as_float(value, f"{owner}.attenuation"), n, (3,), f"{owner}.attenuation")
-    check_nonnegative(arr, f"{owner}.attenuation")
-    return arr
+    return broadcast_lights(as_float(value, f"{owner}.attenuation"), n, (3,),
+                            f"{owner}.attenuation")
 
 
 def _rotate(vectors: Array, rotation: Array) -> Array:
@@ -96,6 +77,28 @@ class AbstractLight(eqx.Module):
     ambient: eqx.AbstractVar[Float[Array, "n 3"]]
     diffuse: eqx.AbstractVar[Float[Array, "n 3"]]
     specular: eqx.AbstractVar[Float[Array, "n 3"]]
+
+    def _rules(self) -> list[Rule]:
+        """The value rules of this module's fields (checked at construction, by ``shade``
+        outside ``jit`` and, through ``eqx.error_if``, inside it): intensities and attenuation
+        coefficients finite and ``>= 0``, positions finite, directions finite and non-zero,
+        spot angles ordered."""
+        owner = type(self).__name__
+        rules = []
+        for name in ("position", "direction"):
+            if hasattr(self, name):
+                rules.append(Rule("finite", f"{owner}.{name}", getattr(self, name)))
+        if hasattr(self, "direction"):
+            rules.append(Rule("nonzero", f"{owner}.direction", self.direction))
+        for name in ("ambient", "diffuse", "specular", "attenuation", "inner_angle",
+                     "outer_angle", "falloff"):
+            if getattr(self, name, None) is not None:
+                rules.append(Rule("nonnegative", f"{owner}.{name}", getattr(self, name)))
+        if hasattr(self, "inner_angle"):
+            rules += [Rule("at_most", f"{owner}.inner_angle", self.inner_angle, self.outer_angle,
+                           "outer_angle"),
+                      Rule("at_most", f"{owner}.outer_angle", self.outer_angle, np.pi, "pi")]
+        return rules
 
     @property
     def count(self) -> int:
@@ -134,6 +137,7 @@ class PointLight(AbstractLight):
             "PointLight", n, ambient=ambient, diffuse=diffuse, specular=specular
         )
         self.attenuation = _attenuation(attenuation, "PointLight", n)
+        check_rules(self._rules())
 
     def incident(self, position):
         offset = _column(self.position, position.ndim - 1) - position
@@ -162,11 +166,12 @@ class DirectionalLight(AbstractLight):
     specular: Float[Array, "n 3"]
 
     def __init__(self, direction, ambient, diffuse, specular):
-        self.direction = _directions(direction, "DirectionalLight", "direction").reshape(-1, 3)
+        self.direction = _vectors(direction, "DirectionalLight", "direction").reshape(-1, 3)
         n = self.direction.shape[0]
         self.ambient, self.diffuse, self.specular = _colours(
             "DirectionalLight", n, ambient=ambient, diffuse=diffuse, specular=specular
         )
+        check_rules(self._rules())
 
     def incident(self, position):
         to_light = -safe_normalize(_column(self.direction, position.ndim - 1))
@@ -215,29 +220,17 @@ class SpotLight(AbstractLight):
         self.position = _vectors(position, "SpotLight", "position").reshape(-1, 3)
         n = self.position.shape[0]
         self.direction = broadcast_lights(
-            _directions(direction, "SpotLight", "direction"), n, (3,), "SpotLight.direction"
+            _vectors(direction, "SpotLight", "direction"), n, (3,), "SpotLight.direction"
         )
-        scalars = {}
-        for name, value in (("inner_angle", inner_angle), ("outer_angle", outer_angle),
-                            ("falloff", falloff)):
-            arr = broadcast_lights(as_float(value, f"SpotLight.{name}"), n, (), f"SpotLight.{name}")
-            check_nonnegative(arr, f"SpotLight.{name}")
-            scalars[name] = arr
         self.inner_angle, self.outer_angle, self.falloff = (
-            scalars["inner_angle"], scalars["outer_angle"], scalars["falloff"])
-        if is_concrete(self.inner_angle) and is_concrete(self.outer_angle):
-            inner, outer = np.asarray(self.inner_angle), np.asarray(self.outer_angle)
-            if np.any(inner > outer):
-                raise ValueError(
-                    "SpotLight.inner_angle: must be <= outer_angle, got inner_angle "
-                    f"{inner.tolist()} and outer_angle {outer.tolist()}"
-                )
-            if np.any(outer > np.pi):
-                raise ValueError(f"SpotLight.outer_angle: must be <= pi, got {outer.tolist()}")
+            broadcast_lights(as_float(value, f"SpotLight.{name}"), n, (), f"SpotLight.{name}")
+            for name, value in (("inner_angle", inner_angle), ("outer_angle", outer_angle),
+                                ("falloff", falloff)))
         self.ambient, self.diffuse, self.specular = _colours(
             "SpotLight", n, ambient=ambient, diffuse=diffuse, specular=specular
         )
         self.attenuation = _attenuation(attenuation, "SpotLight", n)
+        check_rules(self._rules())
 
     def incident(self, position):
         nb = position.ndim - 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 import equinox as eqx
 from jaxtyping import Array, Float
 
-from ._checks import as_float, check_last_axis, check_nonnegative
+from ._checks import Rule, as_float, check_last_axis, check_rules
 
 __all__ = ["Material"]
 
@@ -37,11 +37,16 @@ class Material(eqx.Module):
             arr = as_float(value, f"Material.{name}")
             check_last_axis(arr, f"Material.{name}", (1, 3),
                             "a scalar, an RGB triple (3,) or a map (..., 1) / (..., 3)")
-            check_nonnegative(arr, f"Material.{name}")
             values[name] = arr
         ns = as_float(shininess, "Material.shininess")
         check_last_axis(ns, "Material.shininess", (1,), "a scalar or a map (..., 1)")
-        check_nonnegative(ns, "Material.shininess")
         self.ka, self.kd, self.ks, self.emissive = (
             values["ka"], values["kd"], values["ks"], values["emissive"])
         self.shininess = ns
+        check_rules(self._rules())
+
+    def _rules(self) -> list[Rule]:
+        """Every coefficient, maps included, is finite and ``>= 0``."""
+        return [Rule("nonnegative", f"Material.{name}", getattr(self, name))
+                for name in ("ka", "kd", "ks", "emissive", "shininess")
+                if getattr(self, name) is not None]

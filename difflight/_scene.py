@@ -8,7 +8,7 @@ from typing import Literal
 import equinox as eqx
 from jaxtyping import Array, Float
 
-from ._checks import as_float, check_finite, check_last_axis
+from ._checks import Rule, as_float, check_last_axis, check_rules
 from ._fog import LinearFog
 from ._lights import AbstractLight
 from ._material import Material
@@ -60,9 +60,22 @@ class Scene(eqx.Module):
         if ga.ndim > 1:
             raise ValueError(f"Scene.global_ambient: expected a scalar or (3,), got {ga.shape}")
         check_last_axis(ga, "Scene.global_ambient", (3,), "a scalar or an RGB triple (3,)")
-        check_finite(ga, "Scene.global_ambient")
         self.lights = tuple(lights)
         self.material = material
         self.global_ambient = ga
         self.fog = fog
         self.specular = specular
+        check_rules([Rule("nonnegative", "Scene.global_ambient", ga)])
+
+    def _rules(self) -> list[Rule]:
+        """Every value rule of the scene: its own and its lights', material's and fog's."""
+        rules = [Rule("nonnegative", "Scene.global_ambient", self.global_ambient)]
+        for i, light in enumerate(self.lights):
+            for rule in light._rules():
+                rules.append(Rule(rule.kind, rule.name.replace(
+                    type(light).__name__, f"Scene.lights[{i}]", 1), rule.x, rule.bound,
+                    rule.bound_name))
+        rules += self.material._rules()
+        if self.fog is not None:
+            rules += self.fog._rules()
+        return rules

@@ -53,14 +53,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import _fast, _linear, _terms
-from ._checks import as_float, is_concrete
+from . import _checks, _fast, _linear, _terms
+from ._checks import Rule, as_float, check_rules, is_concrete
 from ._compile import top_level_jit
 from ._gbuffer import GBuffer
 from ._lights import AbstractLight, PointLight, SpotLight, _column
 from ._scene import Scene
 
-__all__ = ["shade"]
+__all__ = ["shade", "check_scene", "precision"]
 
 _BUFFERS = ("normal", "position", "albedo")
 
@@ -571,8 +571,45 @@ def _image_jvp(primals, tangents):
     return primal_out, tangent
 
 
+def precision(*trees) -> tuple[jnp.dtype, jnp.dtype]:
+    """``(compute, result)`` dtypes of ``shade`` for these inputs: ``result`` is
+    ``jnp.result_type`` of their floating leaves (a weakly typed leaf, such as a Python scalar,
+    follows the others); ``compute`` is ``result``, except float32 for float16 and bfloat16
+    (their 10 and 7 mantissa bits are too few for the equation's ``rsqrt``, ``exp(p log x)`` and
+    sums of lights, and the result is rounded once, at the end)."""
+    leaves = [x for x in jax.tree.leaves(trees) if eqx.is_inexact_array(x)]
+    result = jnp.dtype(jnp.result_type(*leaves)) if leaves else jnp.dtype(jnp.result_type(float))
+    if not jnp.issubdtype(result, jnp.floating):
+        raise TypeError(f"shade: expected real floating inputs, got dtype {result}")
+    compute = jnp.dtype(jnp.float32) if jnp.finfo(result).bits < 32 else result
+    return compute, result
+
+
+def _cast(tree, dtype):
+    return jax.tree.map(lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, tree)
+
+
+def _value_flags(scene: Scene, eye: Array) -> tuple[list[Array], list[str]]:
+    """Traced flags and messages for ``eqx.branched_error_if``: every field but the per-sample
+    maps (a pass over the image each; checked at construction and, outside transformations,
+    by ``shade``) and ``eye`` must be finite. Signs and orderings are checked on concrete
+    values only: inside a transformation, finite differences, line searches and solvers
+    evaluate the equation just outside its physical range, where it is still finite."""
+    fields = {r.name: r.x for r in scene._rules()
+              if r.kind in ("finite", "nonnegative") and not _is_map(r.x)}
+    rules = [Rule("finite", n, x) for n, x in fields.items()] + [Rule("finite", "shade.eye", eye)]
+    msgs = [r.message() if r.name.startswith("shade.") else f"shade: {r.message()}"
+            for r in rules]
+    return [_checks.violated(r) for r in rules], msgs
+
+
 @top_level_jit
-def _shade(scene: Scene, gbuffer: GBuffer, eye: Array, nonfinite: str) -> Array:
+def _shade(scene: Scene, gbuffer: GBuffer, eye: Array | None, eye_weak: bool, nonfinite: str,
+           validate: bool) -> Array:
+    compute, result = precision(scene, gbuffer, None if eye_weak else eye)
+    scene, gbuffer = _cast((scene, gbuffer), compute)
+    eye = jnp.zeros(3, compute) if eye is None else eye.astype(compute)
+    flags, msgs = _value_flags(scene, eye) if validate else ([], [])
     batch = gbuffer.shape
     valid = jnp.ones(batch, bool) if gbuffer.mask is None else gbuffer.mask
     buffers = [b for b in (gbuffer.normal, gbuffer.position, gbuffer.albedo) if b is not None]
@@ -581,42 +618,62 @@ def _shade(scene: Scene, gbuffer: GBuffer, eye: Array, nonfinite: str) -> Array:
         for f in finite:
             valid = valid & f
     else:
-        bad = jnp.stack([jnp.any(valid & ~f) for f in finite])
-        msgs = [f"shade: gbuffer.{n} has NaN or Inf inside the mask; pass nonfinite='mask' to "
-                "treat such samples as masked" for n in _BUFFERS[: len(buffers)]]
+        flags += [jnp.any(valid & ~f) for f in finite]
+        msgs += [f"shade: gbuffer.{n} has NaN or Inf inside the mask; pass nonfinite='mask' "
+                 "to treat such samples as masked" for n in _BUFFERS[: len(buffers)]]
+    if flags:
         # Checked on the global ambient, which every image depends on (the check cannot be
         # dead code) and which is small (the conditional it becomes copies three numbers,
         # not a whole buffer, and fuses nothing away).
-        checked = eqx.branched_error_if(
-            scene.global_ambient, jnp.any(bad), jnp.argmax(bad), msgs)
+        bad = jnp.stack(flags)
+        checked = eqx.branched_error_if(scene.global_ambient, jnp.any(bad), jnp.argmax(bad),
+                                        msgs)
         scene = eqx.tree_at(lambda s: s.global_ambient, scene, checked)
     args = (scene, gbuffer, eye, valid)
     # The value from the fast forward pass, the derivatives from _image (see its docstring).
     value = _evaluate(*jax.tree.map(jax.lax.stop_gradient, args), 3)
-    return jnp.moveaxis(value + _image(*args), 0, -1)
+    return jnp.moveaxis(value + _image(*args), 0, -1).astype(result)
 
 
 def shade(
     scene: Scene,
     gbuffer: GBuffer,
-    eye: Float[Array, "3"] = (0.0, 0.0, 0.0),
+    eye: Float[Array, "3"] | None = None,
     *,
     nonfinite: Literal["raise", "mask"] = "raise",
+    validate: bool = True,
 ) -> Float[Array, "*b 3"]:
     """Shade a G-buffer with the lecture's lighting equation.
 
     Args:
         scene: the lights, material, global ambient, fog and specular model.
         gbuffer: normals, positions, optional albedo (= ``K_d``) and mask, (..., 3) each.
-        eye: (3,) eye position in the same space as the scene and G-buffer. The default, the
-            origin, is right for view space (use :class:`Camera` to get there from world space).
+        eye: (3,) eye position in the same space as the scene and G-buffer. The default
+            (``None``) is the origin, right for view space (use :class:`Camera` to get there
+            from world space). A NumPy or JAX array takes part in the precision (below); a
+            Python sequence follows the other inputs.
         nonfinite: what to do with NaN/Inf in the G-buffer inside the mask: ``"raise"`` (an
             error naming the buffer and, outside ``jit``, the number of bad samples) or
             ``"mask"`` (treat those samples as masked out). Either way no NaN reaches the
             image or a gradient.
+        validate: check the scene's values where they are used. Outside every
+            transformation: the rules its constructors apply (finite, intensities and
+            coefficients ``>= 0``, spot angles ordered, fog ``near <= far``; maps included)
+            and a finite ``eye``, as a ``ValueError`` naming the field. Inside
+            ``jit``/``grad``/``vmap``: every field but the per-sample maps, and ``eye``, must
+            be finite (``eqx.error_if``); signs and orderings are not checked there, since
+            finite differences and solvers step just outside the physical range. ``fitting``
+            passes ``False`` (its trial points are its own business; it checks its start).
 
     Returns:
         (..., 3) linear RGB radiance. Masked samples are 0, or the fog colour when there is fog.
+
+    Precision (:func:`precision`): the result's dtype is ``jnp.result_type`` of the G-buffer's,
+    the scene's and ``eye``'s floating arrays; everything, internal constants included, is
+    computed in it, except that float16 and bfloat16 are computed in float32 and rounded once
+    at the end. Mixed inputs are cast inside the compiled program (a float32 G-buffer with a
+    float64 scene under ``jax_enable_x64`` computes in float64); gradients come back in each
+    leaf's own dtype.
 
     Everything is traced through ``equinox.filter_jit``: the scene's structure (light types and
     counts of modules, fog or not, specular model, attenuation or not) selects the program; its
@@ -630,9 +687,11 @@ def shade(
         raise TypeError(f"shade: gbuffer must be a GBuffer, got {type(gbuffer).__name__}")
     if nonfinite not in ("raise", "mask"):
         raise ValueError(f"shade: nonfinite must be 'raise' or 'mask', got {nonfinite!r}")
-    eye = as_float(eye, "shade.eye")
-    if eye.shape != (3,):
-        raise ValueError(f"shade.eye: expected shape (3,), got {tuple(eye.shape)}")
+    eye_weak = eye is not None and not isinstance(eye, jax.Array | np.ndarray)
+    if eye is not None:
+        eye = as_float(eye, "shade.eye")
+        if eye.shape != (3,):
+            raise ValueError(f"shade.eye: expected shape (3,), got {tuple(eye.shape)}")
     mat = scene.material
     if (mat.kd is None) == (gbuffer.albedo is None):
         raise ValueError(
@@ -641,16 +700,30 @@ def shade(
     batch = gbuffer.shape
     for name in _MATERIAL:
         _check_map(getattr(mat, name), f"Material.{name}", batch)
+    if validate:
+        check_scene(scene)
+        if eye is not None:
+            check_rules([Rule("finite", "shade.eye", eye)])
     try:
-        return _shade(scene, gbuffer, eye, nonfinite)
+        return _shade(scene, gbuffer, eye, eye_weak, nonfinite, validate)
     except eqx.EquinoxRuntimeError as err:
         counts = _nonfinite_counts(gbuffer)
-        if counts is None:
+        if counts is None or not any(counts.values()):
             raise
         detail = ", ".join(f"gbuffer.{k}: {v} sample(s)" for k, v in counts.items() if v)
         raise ValueError(
             f"shade: NaN or Inf inside the mask ({detail}); pass nonfinite='mask' to treat "
             "such samples as masked") from err
+
+
+def check_scene(scene: Scene) -> None:
+    """Raise ``ValueError`` naming the field if a concrete value of ``scene`` breaks the rules
+    its constructors apply (``eqx.tree_at`` can set any value; ``shade`` and ``fitting.fit``
+    call this on what they are given). Traced values are skipped (``shade`` checks those inside
+    the program)."""
+    if not isinstance(scene, Scene):
+        raise TypeError(f"check_scene: expected a Scene, got {type(scene).__name__}")
+    check_rules(scene._rules())
 
 
 def _nonfinite_counts(gbuffer: GBuffer) -> dict[str, int] | None:

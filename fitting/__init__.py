@@ -41,6 +41,7 @@ from ._solve import FitError as FitError
 from ._solve import FitResult as FitResult
 from ._solve import History as History
 from ._solve import IdentifiabilityWarning as IdentifiabilityWarning
+from ._solve import StalledFitWarning as StalledFitWarning
 from ._solve import analyse as analyse
 from ._solve import default_tolerance as default_tolerance
 from ._solve import fit as fit

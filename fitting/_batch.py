@@ -110,6 +110,7 @@ from ._solve import (
     _HalfSumSquares,
     _solver_name,
     analyse,
+    check_settings,
     default_tolerance,
     make_solver,
 )
@@ -403,7 +404,9 @@ class BatchResult:
             wall_time=self.wall_time, compile_time=self.compile_time,
             history=History(loss=np.zeros(0), time=np.zeros(0)), warnings=self.warnings[b],
             condition_number=float(self.condition_number[b]), solver=self.solver,
-            leaf_index=self.leaf_index)
+            leaf_index=self.leaf_index,
+            stalled=(self.messages[b] if bool(self.results[b] == optx.RESULTS.successful)
+                     and not self.converged[b] else None))
 
     def summary(self) -> str:
         """One line: how many converged, the worst final loss, the steps, the times."""
@@ -527,13 +530,8 @@ def fit_batch(
     else:
         scene_list = _as_list(scenes, "scenes", count)
     show = None if progress is False or progress is None else progress
-    problems = []
-    for b, (scene, obs) in enumerate(zip(scene_list, obs_list, strict=True)):
-        try:
-            problems.append(make_problem(scene, obs, free, constraints=constraints,
-                                         jacobian=jacobian))
-        except (TypeError, ValueError) as err:
-            raise type(err)(f"problem {b} (scenes[{b}], observations[{b}]): {err}") from err
+    check_settings(rtol=rtol, atol=atol, learning_rate=learning_rate)
+    problems, rejected = _set_up(scene_list, obs_list, free, constraints, jacobian)
     problems = _pad_compacted(problems, scene_list)
     dynamic, static = _check_stackable(problems)
     mesh = batch_mesh() if mesh is None else mesh
@@ -584,6 +582,23 @@ def fit_batch(
                        for b in range(count))
     rss = np.asarray(host["rss"], np.float64)
     m = out["m"]
+    messages = [optx.RESULTS[r] for r in results]
+    if rejected:
+        # Lanes whose problem could not be set up ran a stand-in: report them as given.
+        host["finite"] = np.array(host["finite"], bool)
+        host["natural"] = [np.array(v) for v in host["natural"]]
+        rss, m = rss.copy(), np.asarray(m).copy()
+        scenes_out = list(scenes_out)
+        for b, why in rejected.items():
+            host["finite"][b], rss[b], m[b] = False, np.inf, 0
+            scenes_out[b], messages[b] = scene_list[b], why
+            out["warnings"] = out["warnings"][:b] + ((why,),) + out["warnings"][b + 1:]
+            out["sigma"][b] = out["cond"][b] = np.nan
+            _, _, leaves_b, _ = select_free(scene_list[b], free)
+            for k, leaf in enumerate(leaves):
+                initial[k][b] = host["natural"][k][b] = np.asarray(leaves_b[leaf.index])
+                stderr[k][b] = np.nan
+        scenes_out = tuple(scenes_out)
     result = BatchResult(
         scenes=scenes_out,
         parameters=restructure([np.asarray(v) for v in host["natural"]]),
@@ -591,9 +606,10 @@ def fit_batch(
         stderr=restructure(stderr),
         names=tuple(leaf.name for leaf in leaves),
         constraints=tuple(words),
-        converged=np.array([bool(r == optx.RESULTS.successful) for r in results]),
+        converged=np.array([bool(r == optx.RESULTS.successful) and b not in rejected
+                            for b, r in enumerate(results)]),
         results=results,
-        messages=tuple(optx.RESULTS[r] for r in results),
+        messages=tuple(messages),
         steps=np.asarray(host["steps"]).astype(int),
         loss=0.5 * rss,
         rmse=np.sqrt(rss / np.maximum(m, 1)),
@@ -625,6 +641,27 @@ def fit_batch(
     return result
 
 
+def _set_up(scene_list, obs_list, free, constraints, jacobian):
+    """One :class:`Problem` per lane. A lane whose problem cannot be set up (an empty mask, a
+    NaN target, an invalid scene) does not stop the others: it gets a stand-in (the first good
+    lane's problem) and its message in ``rejected``; with no good lane, the first error is
+    raised."""
+    problems, rejected, first_error = [], {}, None
+    for b, (scene, obs) in enumerate(zip(scene_list, obs_list, strict=True)):
+        try:
+            problems.append(make_problem(scene, obs, free, constraints=constraints,
+                                         jacobian=jacobian))
+        except (TypeError, ValueError) as err:
+            rejected[b] = f"problem {b} (scenes[{b}], observations[{b}]) was not solved: {err}"
+            first_error = first_error or (err, rejected[b])
+            problems.append(None)
+    good = [p for p in problems if p is not None]
+    if not good:
+        err, text = first_error
+        raise type(err)(text) from err
+    return [good[0] if p is None else p for p in problems], rejected
+
+
 def _analyse_all(problems, host, identifiability_rtol) -> dict:
     """:func:`fitting.analyse` per problem from the gathered ``(sqrt(rss), R, G, x)``."""
     count = len(problems)
@@ -644,8 +681,8 @@ def _analyse_all(problems, host, identifiability_rtol) -> dict:
         finish = (None, None, host["g"][b], host["x"][b])
         with _warnings.catch_warnings():
             _warnings.simplefilter("ignore", IdentifiabilityWarning)
-            se, msgs, cond, sigma, _ = analyse(problem, host["u"][b], rtol=identifiability_rtol,
-                                               state=state, finish=finish)
+            se, msgs, cond, sigma, _, _ = analyse(
+                problem, host["u"][b], rtol=identifiability_rtol, state=state, finish=finish)
         stderrs.append(se)
         warns.append(msgs)
         sigmas.append(sigma)

@@ -11,11 +11,11 @@ Default constraints, keyed by the leaf's field name (override with ``constraints
 field                                         natural value ``x`` from unconstrained ``u``
 ============================================  ================================================
 ``ambient``, ``diffuse``, ``specular``,       ``x = softplus(u) = log(1 + e^u)``  (``x > 0``)
-``global_ambient``, ``ks``, ``emissive``,
-``attenuation``, ``falloff``
+``global_ambient``, ``ka``, ``kd``, ``ks``,
+``emissive``, ``attenuation``, ``falloff``,
+fog ``color``
 ``shininess``                                 ``x = 1 + softplus(u)``  (``x > 1``)
-``ka``, ``kd``, ``position``, fog ``color``   ``x = u`` (identity); ``"unit_interval"`` gives
-                                              ``x = sigmoid(u)`` in (0, 1)
+``position``                                  ``x = u`` (identity)
 ``direction``                                 a unit vector, ``u`` in R^2 per light: the
                                               stereographic chart around the initial
                                               direction ``d0`` (covers the sphere but ``-d0``)
@@ -28,6 +28,14 @@ fog ``near`` / ``far``                        ``near = a``, ``far = near + softp
                                               with one fixed, ``far = near + softplus(b)`` or
                                               ``near = far - softplus(a)``
 ============================================  ================================================
+
+Every default keeps a fitted value inside what :class:`difflight.Material`, the lights and
+:func:`difflight.io.read_scene` accept, so a fit's output is always a valid scene. The
+coefficients ``ka``, ``kd``, ``ks`` are kept ``>= 0``, not in ``[0, 1]``: they multiply light
+intensities in the user's units (a Blender point light of P watts is ``P / (4 pi^2)``), so only
+their products with the intensities are physical and an upper bound of 1 would bias a fit whose
+intensities are fixed too low; ``constraints={"material.kd": "unit_interval"}`` gives
+``x = sigmoid(u)`` in (0, 1) where that bound is wanted.
 
 The sets are open: an initial value on the boundary (an intensity of exactly 0, an inner angle
 of 0) has no finite preimage and is refused with a ``ValueError`` naming the leaf; start inside
@@ -214,10 +222,10 @@ _DEFAULTS: dict[str, Any] = {
     "attenuation": Positive(),
     "falloff": Positive(),
     "shininess": Positive(1.0),
-    "ka": Identity(),
-    "kd": Identity(),
+    "ka": Positive(),
+    "kd": Positive(),
     "position": Identity(),
-    "color": Identity(),
+    "color": Positive(),
     "direction": _UNIT_VECTOR,
     "inner_angle": _CONE,
     "outer_angle": _CONE,

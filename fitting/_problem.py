@@ -68,6 +68,12 @@ class Observation(eqx.Module):
         target = np.asarray(target)
         if not np.issubdtype(target.dtype, np.number):
             raise TypeError(f"Observation.target: expected numbers, got dtype {target.dtype}")
+        if not np.issubdtype(target.dtype, np.floating):
+            raise TypeError(
+                f"Observation.target: expected linear radiance as floats, got dtype "
+                f"{target.dtype}: an 8- or 16-bit image is sRGB-encoded; read it with "
+                "difflight.io.read_image (which decodes sRGB to linear), or convert it "
+                "yourself (e.g. image / 255 if it is already linear)")
         if target.shape != batch + (3,):
             raise ValueError(
                 f"Observation.target: expected shape {batch + (3,)} to match the G-buffer, got "
@@ -240,7 +246,8 @@ class Problem(eqx.Module):
 
     def _residual_from_segments(self, segments: Sequence[Array]) -> Float[Array, " m"]:
         scene = self._scene_from(self._natural_from_segments(segments))
-        parts = [(o.scale * (dl.shade(_lit(scene, o.lights), o.gbuffer, o.eye, nonfinite="mask")
+        parts = [(o.scale * (dl.shade(_lit(scene, o.lights), o.gbuffer, o.eye, nonfinite="mask",
+                                         validate=False)
                              - o.target)).ravel()
                  for o in self.observations]
         return jnp.concatenate(parts) if len(parts) > 1 else parts[0]
@@ -367,6 +374,7 @@ def make_problem(scene: dl.Scene, observations, free, *, constraints=None,
             raise ValueError(
                 f"observations[{i}].gbuffer: K_d must come from exactly one of material.kd and "
                 "gbuffer.albedo")
+    dl.check_scene(scene)
     leaves, _, scene_leaves, treedef = select_free(scene, free)
     cons = resolve_constraints(scene, leaves, constraints)
     with_path, _ = jtu.tree_flatten_with_path(scene)

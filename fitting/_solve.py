@@ -43,6 +43,28 @@ class IdentifiabilityWarning(UserWarning):
     """Some free parameters are not determined by the data (only a combination of them is)."""
 
 
+class StalledFitWarning(UserWarning):
+    """A solve that optimistix calls successful stopped where it started or far from a
+    minimum (see :func:`stall_message`)."""
+
+
+def check_settings(**settings) -> None:
+    """Solver settings: ``rtol``, ``atol`` (``None`` for the default, else finite and
+    ``>= 0``) and ``learning_rate`` (finite and ``> 0``); a ``ValueError`` names the one that
+    is not."""
+    for name, value in settings.items():
+        if value is None and name in ("rtol", "atol"):
+            continue
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise TypeError(f"{name}: expected a number, got {value!r}") from None
+        low_ok = v > 0 if name == "learning_rate" else v >= 0
+        if not (np.isfinite(v) and low_ok):
+            want = "> 0" if name == "learning_rate" else ">= 0"
+            raise ValueError(f"{name}: expected a finite number {want}, got {value!r}")
+
+
 # ---------------------------------------------------------------------------------------------
 # Solvers
 # ---------------------------------------------------------------------------------------------
@@ -372,7 +394,10 @@ def analyse(problem: Problem, u, *, rtol: float | None = None, state=None, finis
 
     ``state``: the final solver state, whose residual and Jacobian are reused when it has them;
     ``finish``: the output of ``_finish(problem, u)`` when already computed.
-    Returns ``(stderr_flat (natural), warnings, condition_number, sigma, rss)``.
+    Returns ``(stderr_flat (natural), warnings, condition_number, sigma, rss, reachable)``;
+    ``reachable`` is the ``sum r^2`` that one Gauss-Newton step from ``u`` predicts, ``r``'s
+    part outside the span of the live singular directions (``rss`` itself at a stationary
+    point).
     """
     r, jac = (np.asarray(a, np.float64) for a in _residual_and_jacobian(problem, u, state))
     _, _, g, x = _finish(problem, u) if finish is None else finish
@@ -390,7 +415,7 @@ def analyse(problem: Problem, u, *, rtol: float | None = None, state=None, finis
         msgs.append(f"{names[i]}{elems[i]} has no effect on the residual (zero Jacobian column): "
                     "the data say nothing about it")
     d_safe = np.where(dead, 1.0, d)
-    _, s, vt = np.linalg.svd(jac / d_safe, full_matrices=False)
+    left, s, vt = np.linalg.svd(jac / d_safe, full_matrices=False)
     v = vt.T
     smax = s[0] if s.size and s[0] > 0 else 1.0
     null = s < rtol * smax
@@ -414,7 +439,34 @@ def analyse(problem: Problem, u, *, rtol: float | None = None, state=None, finis
     var = np.where(depends, np.inf, var)
     for msg in msgs:
         _warnings.warn(msg, IdentifiabilityWarning, stacklevel=3)
-    return np.sqrt(var), tuple(msgs), cond, float(np.sqrt(sigma2)), rss
+    reachable = rss  # unknown from a compressed (R factor) state: assume stationary
+    if left.shape[0] == r.shape[0]:
+        along = left[:, keep].T @ r
+        reachable = max(rss - float(along @ along), 0.0)
+    return np.sqrt(var), tuple(msgs), cond, float(np.sqrt(sigma2)), rss, reachable
+
+
+def stall_message(u0, u, steps: int, rss: float, reachable: float) -> str | None:
+    """Why a solve that optimistix calls successful is not a solution, or ``None``.
+
+    Two signs, both of a solve that stopped where it started or far from a stationary point:
+    no parameter moved in ``steps >= 1`` steps although the loss is not already ~0; or one
+    Gauss-Newton step from the final point (``reachable``, from :func:`analyse`) predicts less
+    than half the final ``sum r^2``. At a minimum the prediction equals ``rss``; a converged
+    noisy fit never triggers either.
+    """
+    if not rss > 0:
+        return None
+    if steps >= 1 and np.array_equal(np.asarray(u0), np.asarray(u)) and reachable < rss:
+        return (f"no parameter moved in {steps} step(s), and the loss {0.5 * rss:.3g} is not "
+                f"a minimum (one Gauss-Newton step predicts {0.5 * reachable:.3g}): the start "
+                "is probably where the image does not depend on the free parameters (a light "
+                "far away, a zero intensity); start closer or free fewer parameters")
+    if reachable < 0.5 * rss:
+        return (f"the solver stopped at loss {0.5 * rss:.3g}, but one Gauss-Newton step from "
+                f"there predicts {0.5 * reachable:.3g}: not a minimum; try tighter rtol/atol, "
+                "more steps or another start")
+    return None
 
 
 def _null_messages(proj, names, elems, nat, g, x, d, s, null, smax):
@@ -493,6 +545,9 @@ class FitResult:
         warnings: identifiability messages (also issued as :class:`IdentifiabilityWarning`).
         condition_number: of the column-scaled Jacobian at the solution.
         solver: the solver's name.
+        stalled: ``None``, or why a solve optimistix calls successful is not a solution (see
+            :func:`stall_message`; also issued as :class:`StalledFitWarning`); ``success`` is
+            False then.
     """
 
     scene: dl.Scene
@@ -515,13 +570,17 @@ class FitResult:
     condition_number: float
     solver: str
     leaf_index: tuple[int, ...] = ()
+    stalled: str | None = None
 
     @property
     def success(self) -> bool:
-        return bool(self.result == optx.RESULTS.successful)
+        """The solve succeeded (optimistix's ``successful``) and did not stall."""
+        return bool(self.result == optx.RESULTS.successful) and self.stalled is None
 
     @property
     def message(self) -> str:
+        if self.stalled is not None and bool(self.result == optx.RESULTS.successful):
+            return f"stalled: {self.stalled}"
         return optx.RESULTS[self.result]
 
     def report(self, truth: dl.Scene | None = None) -> str:
@@ -595,6 +654,7 @@ def fit(
     """
     if not isinstance(max_steps, int) or max_steps < 0:
         raise ValueError(f"max_steps: expected an int >= 0, got {max_steps!r}")
+    check_settings(rtol=rtol, atol=atol, learning_rate=learning_rate)
     problem = make_problem(scene, observations, free, constraints=constraints,
                            jacobian=jacobian)
     u0 = _start(problem)
@@ -612,9 +672,15 @@ def fit(
                        f"{optx.RESULTS[result]} (pass throw=False to get the result anyway)")
     finish = _finish(problem, u)
     fitted_scene, fitted, _, _ = finish
-    stderr_flat, msgs, cond, sigma, rss = analyse(problem, u, rtol=identifiability_rtol,
-                                                  state=state if steps else None,
-                                                  finish=finish)
+    stderr_flat, msgs, cond, sigma, rss, reachable = analyse(
+        problem, u, rtol=identifiability_rtol, state=state if steps else None, finish=finish)
+    stalled = None
+    if bool(result == optx.RESULTS.successful):
+        stalled = stall_message(u0, u, steps, rss, reachable)
+        if stalled is not None:
+            _warnings.warn(f"fit: {stalled}", StalledFitWarning, stacklevel=2)
+            if throw:
+                raise FitError(f"fit: the {name} solve stalled after {steps} steps: {stalled}")
     _, template, _, _ = select_free(scene, free)
     initial = [jnp.asarray(problem.scene_leaves[leaf.index]) for leaf in problem.leaves]
     sizes = [int(np.prod(leaf.shape, dtype=int)) for leaf in problem.leaves]
@@ -647,4 +713,5 @@ def fit(
         condition_number=cond,
         solver=name,
         leaf_index=tuple(leaf.index for leaf in problem.leaves),
+        stalled=stalled,
     )

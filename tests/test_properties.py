@@ -51,10 +51,12 @@ TIE_FOG_TO_BLINN = PROFILE == "ci"
 SAMPLES = 6
 
 
-@pytest.fixture(params=["float32", "float64"])
+@pytest.fixture(params=["float32", "float32-x64", "float64"])
 def dtype(request):
-    with enable_x64(request.param == "float64"):
-        yield jnp.dtype(request.param)
+    """float32 with x64 off and on (the precision policy computes float32 data in float32
+    either way), and float64."""
+    with enable_x64(request.param != "float32"):
+        yield jnp.dtype(request.param.split("-")[0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -150,10 +152,10 @@ def scenes(draw, *, moderate=False, fog=None, specular=None, tie=False):
     return scene, gbuffer
 
 
-def build(scene, gbuffer):
-    """dl objects in the current default dtype; fog set afterwards (far == near is allowed)."""
+def build(scene, gbuffer, dtype):
+    """dl objects in ``dtype``; fog set afterwards (far == near is allowed)."""
     fog = scene["fog"]
-    s, g = to_dl(dict(scene, fog=None), gbuffer)
+    s, g = to_dl(dict(scene, fog=None), gbuffer, dtype)
     if fog is not None:
         f = dl.LinearFog(jnp.asarray(fog["color"], s.global_ambient.dtype), 0.0, 1.0)
         f = eqx.tree_at(lambda f: (f.near, f.far), f, (jnp.asarray(fog["near"], f.near.dtype),
@@ -205,7 +207,7 @@ def _eye():
 @SETTINGS
 @given(case=scenes(tie=TIE_FOG_TO_BLINN))
 def test_values_and_gradients_are_finite(dtype, case):
-    scene, gbuffer = build(*case)
+    scene, gbuffer = build(*case, dtype)
     image, grads = _value_and_grads(scene, gbuffer.normal, gbuffer.position, _eye(),
                                     gbuffer.mask)
     assert image.dtype == dtype
@@ -219,7 +221,7 @@ def test_values_and_gradients_are_finite(dtype, case):
 @given(case=scenes())
 def test_radiance_is_nonnegative(dtype, case):
     # every intensity, coefficient and the fog colour are >= 0, so every term is >= 0
-    scene, gbuffer = build(*case)
+    scene, gbuffer = build(*case, dtype)
     image = np.asarray(_shade(scene, gbuffer))
     assert np.all(image >= 0), image.min()
 
@@ -234,8 +236,8 @@ def test_linear_in_light_intensities(dtype, case, other, a, b):
     for mine, theirs in zip(other_dict["lights"], other[0]["lights"], strict=True):
         for k in ("ambient", "diffuse", "specular"):
             mine[k] = theirs[k]
-    s1, g = build(scene_dict, gbuffer_dict)
-    s2, _ = build(other_dict, gbuffer_dict)
+    s1, g = build(scene_dict, gbuffer_dict, dtype)
+    s2, _ = build(other_dict, gbuffer_dict, dtype)
 
     def mix(x, y):
         return jax.tree_util.tree_map(lambda p, q: p * a + q * b, x, y)
@@ -262,7 +264,7 @@ def test_linear_in_light_intensities(dtype, case, other, a, b):
 def test_light_contributions_add(dtype, case):
     # f(A + B) = f(A) + f(B) - f(no lights): shading with lights A and B equals A plus B minus
     # the doubly counted light-independent part (emissive + global ambient, and the fog blend).
-    scene, g = build(*case)
+    scene, g = build(*case, dtype)
     point, directional, spot = scene.lights
     first, second = (point, spot), (directional,)
     both = np.asarray(_shade(scene, g), np.float64)
@@ -304,7 +306,7 @@ def test_rigid_motion_changes_nothing(precision, data, seed):
         view[:3, :3] = _random_rotation(rng)
         view[:3, 3] = rng.uniform(-3, 3, 3)
         camera = dl.Camera(jnp.asarray(view, jnp.result_type(float)))
-        scene, g = build(scene_dict, gbuffer_dict)
+        scene, g = build(scene_dict, gbuffer_dict, jnp.result_type(float))
         before = np.asarray(_shade(scene, g, _eye()), np.float64)
         after = np.asarray(_shade(camera.transform(scene), camera.transform(g),
                                   camera.point(_eye())), np.float64)
@@ -361,8 +363,8 @@ def test_attenuation_never_brightens(dtype, case):
     plain = dict(scene_dict, lights=[
         dict(light, attenuation=None) if "attenuation" in light else light
         for light in scene_dict["lights"]])
-    s, g = build(scene_dict, gbuffer_dict)
-    s_plain, _ = build(plain, gbuffer_dict)
+    s, g = build(scene_dict, gbuffer_dict, dtype)
+    s_plain, _ = build(plain, gbuffer_dict, dtype)
     with_att = np.asarray(_shade(s, g), np.float64)
     without = np.asarray(_shade(s_plain, g), np.float64)
     eps = 1e-6 if dtype == jnp.float32 else 1e-14
