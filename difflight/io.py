@@ -29,7 +29,6 @@ from __future__ import annotations
 import contextlib
 import os
 import re
-import struct
 import tempfile
 import zlib
 from pathlib import Path
@@ -169,136 +168,52 @@ def _new_file_mode(path: Path) -> int:
 
 
 # --------------------------------------------------------------------------------------------
-# PNG (own encoder for 8/16 bit; own decoder for 16 bit, which Pillow truncates to 8 bit)
+# PNG (imagecodecs, i.e. libpng: exact 8- and 16-bit samples; Pillow truncates 16-bit RGB)
 # --------------------------------------------------------------------------------------------
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples per pixel
-
-
-def _png_chunk(kind: bytes, data: bytes) -> bytes:
-    return (struct.pack(">I", len(data)) + kind + data
-            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+_PNG_IHDR_END = 33  # signature (8 bytes) + IHDR chunk (4 length + 4 type + 13 data + 4 CRC)
+_PNG_IEND = b"IEND\xaeB`\x82"  # the closing chunk's type and CRC: every complete PNG has it
+_PNG_SRGB_CHUNK = (b"\x00\x00\x00\x01sRGB\x00"  # rendering intent 0: perceptual
+                   + zlib.crc32(b"sRGB\x00").to_bytes(4, "big"))
 
 
 def _png_encode(samples: np.ndarray, *, srgb: bool) -> bytes:
-    """PNG bytes of (H, W, C) uint8/uint16 samples, C in 1..4; 'Up' filter on every row."""
-    h, w, c = samples.shape
-    colour_type = {1: 0, 2: 4, 3: 2, 4: 6}[c]
-    depth = 16 if samples.dtype == np.uint16 else 8
-    raw = np.ascontiguousarray(samples.astype(">u2" if depth == 16 else np.uint8))
-    rows = raw.view(np.uint8).reshape(h, -1)
-    up = rows.copy()
-    up[1:] -= rows[:-1]  # uint8 arithmetic wraps modulo 256, as PNG's filters do
-    body = np.concatenate([np.full((h, 1), 2, np.uint8), up], axis=1).tobytes()
-    ihdr = struct.pack(">IIBBBBB", w, h, depth, colour_type, 0, 0, 0)
-    out = [_PNG_SIGNATURE, _png_chunk(b"IHDR", ihdr)]
-    if srgb:
-        out.append(_png_chunk(b"sRGB", b"\x00"))  # rendering intent: perceptual
-    out += [_png_chunk(b"IDAT", zlib.compress(body, 6)), _png_chunk(b"IEND", b"")]
-    return b"".join(out)
+    """PNG bytes of (H, W, C) uint8/uint16 samples, C in 1..4, with an sRGB chunk if ``srgb``.
 
-
-def _png_structure(data: bytes, path) -> tuple[dict, bytes]:
-    """Check signature, chunk lengths, CRCs and IEND; return the IHDR fields and the IDAT bytes."""
-    if data[:8] != _PNG_SIGNATURE:
-        raise ImageFileError(f"{path}: not a PNG file (bad signature)")
-    pos, idat, header, ended = 8, [], None, False
-    while pos < len(data):
-        if pos + 12 > len(data):
-            break
-        (length,) = struct.unpack(">I", data[pos:pos + 4])
-        kind = data[pos + 4:pos + 8]
-        end = pos + 12 + length
-        if end > len(data):
-            break
-        body = data[pos + 8:pos + 8 + length]
-        (crc,) = struct.unpack(">I", data[end - 4:end])
-        if zlib.crc32(kind + body) & 0xFFFFFFFF != crc:
-            raise ImageFileError(f"{path}: corrupt PNG (CRC mismatch in chunk {kind!r})")
-        if kind == b"IHDR":
-            w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", body)
-            header = {"width": w, "height": h, "depth": depth, "colour_type": ctype,
-                      "interlace": interlace}
-        elif kind == b"IDAT":
-            idat.append(body)
-        elif kind == b"IEND":
-            ended = True
-            break
-        pos = end
-    if not ended:
-        raise ImageFileError(f"{path}: truncated PNG (file ends after {len(data)} bytes, "
-                             "before the IEND chunk)")
-    if header is None or header["colour_type"] not in _PNG_CHANNELS:
-        raise ImageFileError(f"{path}: corrupt PNG (missing or invalid IHDR)")
-    return header, b"".join(idat)
-
-
-def _png_unfilter(filtered: np.ndarray, kinds: np.ndarray) -> np.ndarray:
-    """Undo PNG row filters on (H, W, bpp) bytes, walking anti-diagonals (H + W - 1 steps).
-
-    Pixel (y, x) depends on its left (a), upper (b) and upper-left (c) neighbours only, all on
-    earlier anti-diagonals, so each diagonal is reconstructed in one vectorised step.
+    libpng writes IHDR first, so the constant sRGB chunk goes right after it, before IDAT as
+    the PNG specification requires.
     """
-    h, w, bpp = filtered.shape
-    rec = np.zeros((h + 1, w + 1, bpp), np.int32)  # zero row/column: neighbours outside = 0
-    f = filtered.astype(np.int32)
-    for d in range(h + w - 1):
-        ys = np.arange(max(0, d - w + 1), min(h - 1, d) + 1)
-        xs = d - ys
-        a, b, c = rec[ys + 1, xs], rec[ys, xs + 1], rec[ys, xs]
-        t = kinds[ys][:, None]
-        p = a + b - c
-        pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
-        paeth = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
-        pred = np.select([t == 1, t == 2, t == 3, t == 4], [a, b, (a + b) >> 1, paeth], 0)
-        rec[ys + 1, xs + 1] = (f[ys, xs] + pred) & 0xFF
-    return rec[1:, 1:].astype(np.uint8)
+    import imagecodecs
 
-
-def _png_decode16(header: dict, idat: bytes, path) -> np.ndarray:
-    h, w, c = header["height"], header["width"], _PNG_CHANNELS[header["colour_type"]]
-    if header["interlace"]:
-        raise ImageFileError(f"{path}: interlaced 16-bit PNG is not supported; save it without "
-                             "interlacing, or as a float TIFF/EXR")
-    try:
-        raw = zlib.decompress(idat)
-    except zlib.error as e:
-        raise ImageFileError(f"{path}: corrupt PNG image data ({e})") from e
-    stride = w * c * 2
-    if len(raw) != h * (stride + 1):
-        raise ImageFileError(f"{path}: truncated PNG image data ({len(raw)} bytes, expected "
-                             f"{h * (stride + 1)})")
-    rows = np.frombuffer(raw, np.uint8).reshape(h, stride + 1)
-    kinds = rows[:, 0]
-    if np.any(kinds > 4):
-        raise ImageFileError(f"{path}: corrupt PNG (row filter type {int(kinds.max())})")
-    pixels = _png_unfilter(rows[:, 1:].reshape(h, w, 2 * c), kinds)
-    return pixels.reshape(h, -1).view(">u2").reshape(h, w, c).astype(np.uint16)
+    # A fresh C-order copy: imagecodecs refuses the zero strides NumPy gives size-1 axes.
+    data = bytes(imagecodecs.png_encode(np.array(samples, order="C", copy=True)))
+    if not srgb:
+        return data
+    return data[:_PNG_IHDR_END] + _PNG_SRGB_CHUNK + data[_PNG_IHDR_END:]
 
 
 def _read_png(path) -> tuple[np.ndarray, int]:
-    """(H, W, C) integer samples and the bit depth (8 or 16)."""
+    """(H, W, C) integer samples and the bit depth (8 or 16).
+
+    Palette images come back as RGB(A), grey images of 1, 2 or 4 bits as 8-bit grey.
+    """
+    import imagecodecs
+
     data = Path(path).read_bytes()
-    header, idat = _png_structure(data, path)
-    if header["depth"] == 16:
-        return _png_decode16(header, idat, path), 16
-    import io as _pyio
-
-    from PIL import Image
-
+    if not imagecodecs.png_check(data):
+        raise ImageFileError(f"{path}: not a PNG file (bad signature)")
+    if data.rfind(_PNG_IEND) < 0:
+        raise ImageFileError(f"{path}: truncated PNG (file ends after {len(data)} bytes, "
+                             "before the IEND chunk)")
     try:
-        with Image.open(_pyio.BytesIO(data)) as im:
-            im.load()
-            if im.mode in ("P", "PA", "1", "L;4"):
-                im = im.convert("RGBA" if "transparency" in im.info or im.mode == "PA"
-                                else "RGB")
-            arr = np.asarray(im)
-    except Exception as e:  # Pillow raises OSError/SyntaxError/ValueError on bad data
-        raise ImageFileError(f"{path}: cannot decode PNG ({e})") from e
-    if arr.dtype != np.uint8:  # e.g. 16-bit grey via Pillow's "I;16"; not reached for depth 16
+        arr = np.asarray(imagecodecs.png_decode(data))
+    except UnicodeDecodeError as e:  # libpng's message quoted a garbled chunk name
+        raise ImageFileError(f"{path}: corrupt PNG (invalid chunk)") from e
+    except Exception as e:  # imagecodecs.PngError: CRC error, bad zlib data, ...
+        raise ImageFileError(f"{path}: corrupt PNG ({e})") from e
+    if arr.dtype not in (np.uint8, np.uint16):
         raise ImageFileError(f"{path}: unsupported PNG sample type {arr.dtype}")
-    return (arr[..., None] if arr.ndim == 2 else arr), 8
+    return (arr[..., None] if arr.ndim == 2 else arr), 8 * arr.dtype.itemsize
 
 
 # --------------------------------------------------------------------------------------------

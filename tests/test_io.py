@@ -115,7 +115,7 @@ def _naive_png(samples: np.ndarray, filters) -> bytes:
             + chunk(b"IDAT", zlib.compress(bytes(out))) + chunk(b"IEND", b""))
 
 
-@pytest.mark.parametrize("channels", [1, 3, 4])
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
 def test_png16_decoder_all_filter_types(tmp_path, channels):
     # random rows, and rows of bytes 0..4, where Paeth's tie between b and c matters
     small = RNG.integers(0, 5, size=(8, 7, channels, 2))
@@ -126,10 +126,32 @@ def test_png16_decoder_all_filter_types(tmp_path, channels):
     rgb, alpha = io.read_image(path, linear=True, alpha=True, dtype=np.float64)
     colour = samples[..., :3] if channels >= 3 else np.repeat(samples[..., :1], 3, axis=-1)
     np.testing.assert_array_equal(rgb, colour / 65535.0)
-    if channels == 4:
-        np.testing.assert_array_equal(alpha, samples[..., 3] / 65535.0)
+    if channels in (2, 4):
+        np.testing.assert_array_equal(alpha, samples[..., -1] / 65535.0)
     else:
         assert alpha is None
+
+
+@pytest.mark.parametrize("channels", [1, 3, 4])
+def test_png16_is_not_truncated_to_8_bits(tmp_path, channels):
+    # Samples that differ only in their low byte: an 8-bit reader or writer merges them.
+    high = RNG.integers(0, 256, size=(5, 6, channels))
+    samples = (high * 256 + RNG.integers(1, 256, size=high.shape)).astype(np.uint16)
+    path = tmp_path / "w.png"
+    path.write_bytes(_naive_png(samples, filters=[0]))
+    back = io.read_image(path, linear=True, alpha=True, dtype=np.float64)
+    planes = np.concatenate([back[0], back[1][..., None]], -1) if channels == 4 else back[0]
+    np.testing.assert_array_equal(planes * 65535.0, np.broadcast_to(samples, planes.shape))
+    # the writer: IHDR says 16 bits and the samples read back are not 8-bit values widened
+    x = RNG.uniform(size=(9, 11, 3))
+    io.write_png(tmp_path / "x.png", x, bits=16)
+    data = (tmp_path / "x.png").read_bytes()
+    assert data[24] == 16  # IHDR bit depth (signature 8, length 4, type 4, width 4, height 4)
+    assert list(_png_chunk_offsets(data)) == [b"IHDR", b"sRGB", b"IDAT", b"IEND"]
+    got = io.read_image(tmp_path / "x.png", linear=True, dtype=np.float64) * 65535.0
+    want = np.round(io.srgb_encode(x) * 65535.0)
+    np.testing.assert_array_equal(got, want)
+    assert np.count_nonzero(want % 257) > want.size // 2
 
 
 def test_png8_alpha_is_not_srgb_decoded(tmp_path):
@@ -174,13 +196,26 @@ def test_truncated_png_is_reported(tmp_path, bits):
         io.read_image(path)
 
 
-def test_corrupt_png_crc_is_reported(tmp_path):
+def _png_chunk_offsets(data: bytes) -> dict:
+    """{chunk type: (offset of its data, length)} of a PNG, read with struct (independently)."""
+    out, pos = {}, 8
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos:pos + 4])
+        out.setdefault(data[pos + 4:pos + 8], (pos + 8, length))
+        pos += 12 + length
+    return out
+
+
+@pytest.mark.parametrize("where, message", [("crc", "IDAT: CRC error"), ("data", "corrupt PNG"),
+                                            ("type", "corrupt PNG")])
+def test_corrupt_png_is_reported(tmp_path, where, message):
     path = tmp_path / "c.png"
     io.write_png(path, RNG.uniform(size=(4, 4, 3)))
     data = bytearray(path.read_bytes())
-    data[40] ^= 0xFF  # inside IDAT (after signature 8 + IHDR 25 + sRGB 13 bytes)
+    start, length = _png_chunk_offsets(bytes(data))[b"IDAT"]
+    data[{"crc": start + length, "data": start + length // 2, "type": start - 2}[where]] ^= 0xFF
     path.write_bytes(bytes(data))
-    with pytest.raises(io.ImageFileError, match="CRC mismatch"):
+    with pytest.raises(io.ImageFileError, match=rf"c\.png: .*{message}"):
         io.read_image(path)
 
 
