@@ -56,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._files import _read_raw, atomic_write, srgb_decode
 from ._fog import LinearFog
 from ._lights import AbstractLight, DirectionalLight, PointLight, SpotLight
 from ._material import Material
@@ -170,8 +171,6 @@ def _material_value(value, source, keypath: str, base_dir: Path | None, *, colou
 
 
 def _load_map(name: str, source, keypath: str, base_dir: Path | None, *, colour: bool):
-    from . import io as _io
-
     path = Path(name)
     if not path.is_absolute() and base_dir is not None:
         path = base_dir / path
@@ -181,12 +180,12 @@ def _load_map(name: str, source, keypath: str, base_dir: Path | None, *, colour:
     if not colour and suffix in (".png", ".jpg", ".jpeg", ".exr"):
         _fail(source, keypath, "a shininess map must be a one-channel .npy or .tif file")
     try:
-        raw, display = _io._read_raw(path)
+        raw, display = _read_raw(path)
     except ValueError as e:
         _fail(source, keypath, str(e))
     if suffix != ".npy" and raw.ndim == 3 and raw.shape[-1] in (2, 4):
         raw = raw[..., :-1]  # drop alpha
-    return _io.srgb_decode(raw) if display else raw
+    return srgb_decode(raw) if display else raw
 
 
 def scene_from_dict(data: dict, *, base_dir=None, source: str | None = None) -> Scene:
@@ -557,8 +556,6 @@ def write_scene(path, scene: Scene, *, fit: dict | None = None, overwrite: bool 
     Per-pixel material maps are written beside it as ``<stem>.<field>.npy`` and referenced by
     relative path. Refuses to replace any existing file unless ``overwrite``.
     """
-    from . import io as _io
-
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in (".json", ".toml"):
@@ -580,10 +577,10 @@ def write_scene(path, scene: Scene, *, fit: dict | None = None, overwrite: bool 
                                       "replace it")
     text = _dump_json(data) if suffix == ".json" else _dump_toml(data)
     for target, array in maps.items():
-        with _io.atomic_write(target, overwrite=overwrite) as tmp:
+        with atomic_write(target, overwrite=overwrite) as tmp:
             with open(tmp, "wb") as f:
                 np.save(f, array)
-    with _io.atomic_write(path, overwrite=overwrite) as tmp:
+    with atomic_write(path, overwrite=overwrite) as tmp:
         tmp.write_text(text, encoding="utf-8")
 
 

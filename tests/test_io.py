@@ -6,9 +6,11 @@ second readers and writers, and a naive per-byte PNG filter implementation writt
 
 from __future__ import annotations
 
+import ast
 import os
 import struct
 import zlib
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -17,9 +19,34 @@ import pytest
 import tifffile
 
 import difflight as dl
-from difflight import io
+from difflight import _files, io
 
 RNG = np.random.default_rng(7)
+
+
+def _difflight_imports(module) -> set[str]:
+    """The difflight modules that ``module``'s source imports anywhere (functions included)."""
+    tree = ast.parse(Path(module.__file__).read_text(encoding="utf-8"))
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            found |= {node.module} if node.module else {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("difflight"):
+            found.add(node.module.removeprefix("difflight").lstrip(".") or "difflight")
+        elif isinstance(node, ast.Import):
+            found |= {a.name.removeprefix("difflight.") for a in node.names
+                      if a.name.startswith("difflight.")}
+    return found
+
+
+def test_file_modules_stand_in_layers():
+    # _files <- _scenefile <- io: no module imports one above it, not even lazily.
+    from difflight import _scenefile
+
+    assert not {"io", "_scenefile"} & _difflight_imports(_files)
+    assert "io" not in _difflight_imports(_scenefile)
+    assert {"_files", "_scenefile"} <= _difflight_imports(io)
+    assert io.read_scene is _scenefile.read_scene and io.atomic_write is _files.atomic_write
 
 
 # --------------------------------------------------------------------------------------------
@@ -29,8 +56,8 @@ RNG = np.random.default_rng(7)
 
 def test_srgb_published_constants():
     # IEC 61966-2-1: a = 0.055, gamma = 2.4, slope 12.92, cut-offs 0.0031308 / 0.04045.
-    assert (io._SRGB_A, io._SRGB_GAMMA, io._SRGB_LINEAR_SLOPE) == (0.055, 2.4, 12.92)
-    assert (io._SRGB_LINEAR_CUTOFF, io._SRGB_ENCODED_CUTOFF) == (0.0031308, 0.04045)
+    assert (_files._SRGB_A, _files._SRGB_GAMMA, _files._SRGB_LINEAR_SLOPE) == (0.055, 2.4, 12.92)
+    assert (_files._SRGB_LINEAR_CUTOFF, _files._SRGB_ENCODED_CUTOFF) == (0.0031308, 0.04045)
     # Widely tabulated values: 8-bit 128 -> 0.2158605 linear; 18 % grey -> 0.4613561 encoded;
     # the linear segment's ends; the end points.
     np.testing.assert_allclose(io.srgb_decode(128 / 255), 0.21586050011389923, rtol=1e-12)
