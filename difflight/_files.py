@@ -10,7 +10,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
+import signal
+import stat
 import tempfile
+import threading
+import time
 import zlib
 from pathlib import Path
 
@@ -66,14 +71,21 @@ def srgb_decode(encoded) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+STALE_TEMPORARY_S = 600.0  # a temporary of the target untouched this long is a killed writer's
+_TERMINATING = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
 @contextlib.contextmanager
 def atomic_write(path, *, overwrite: bool = False):
     """Yield a temporary path beside ``path``; move it to ``path`` only if the block succeeds.
 
-    The temporary file is fsynced before the move. Without ``overwrite`` the move is a hard link
-    (which fails if ``path`` appeared meanwhile) where the file system allows, so an existing
-    file is never replaced. On any exception the temporary file is removed and ``path`` is left
-    as it was.
+    The temporary file (``.NAME.XXXXXXXX.EXT.part``) is fsynced before the move. Without
+    ``overwrite`` the move is a hard link (which fails if ``path`` appeared meanwhile) where the
+    file system allows, so an existing file is never replaced. On any exception, and on SIGTERM
+    or SIGHUP (see :func:`_signals_unwind`), the temporary file is removed and ``path`` is left
+    as it was. Nothing can run on SIGKILL: the next write of the same target removes that
+    target's temporaries untouched for :data:`STALE_TEMPORARY_S` seconds. Errors of the file
+    system name ``path``, not the temporary.
     """
     path = Path(path)
     if path.exists() and not overwrite:
@@ -81,31 +93,107 @@ def atomic_write(path, *, overwrite: bool = False):
     if path.is_dir():
         raise IsADirectoryError(f"{path}: is a directory")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".part",
-                               dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp, _new_file_mode(path))  # mkstemp makes 0600; give the usual permissions
-        if overwrite:
-            os.replace(tmp, path)
-        else:
+    _remove_stale_temporaries(path)
+    with _signals_unwind():
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".part",
+                                       dir=path.parent)
+        except OSError as e:
+            _raise_naming(e, e.filename, path)
+        os.close(fd)
+        try:
             try:
-                os.link(tmp, path)
-            except FileExistsError:
-                raise FileExistsError(
-                    f"{path}: exists; pass overwrite=True (--overwrite) to replace it") from None
-            except OSError:  # no hard links here (e.g. some network file systems)
-                if path.exists():
-                    raise FileExistsError(
-                        f"{path}: exists; pass overwrite=True (--overwrite) to replace it"
-                    ) from None
-                os.replace(tmp, path)
+                yield Path(tmp)
+                _move_into_place(tmp, path, overwrite)
+            except OSError as e:
+                _raise_naming(e, tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+def _move_into_place(tmp: str, path: Path, overwrite: bool) -> None:
+    """fsync ``tmp``, give it the usual permissions and move it to ``path`` (see atomic_write)."""
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.chmod(tmp, _new_file_mode(path))  # mkstemp makes 0600; give the usual permissions
+    if overwrite:
+        os.replace(tmp, path)
+        return
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise FileExistsError(
+            f"{path}: exists; pass overwrite=True (--overwrite) to replace it") from None
+    except OSError:  # no hard links here (e.g. some network file systems)
+        if path.exists():
+            raise FileExistsError(
+                f"{path}: exists; pass overwrite=True (--overwrite) to replace it") from None
+        os.replace(tmp, path)
+
+
+def _raise_naming(err: OSError, tmp, path: Path):
+    """Re-raise ``err``; as the same kind of error naming ``path`` if it named the temporary."""
+    if err.errno is None or err.filename is None or str(err.filename) != str(tmp):
+        raise err
+    raise type(err)(err.errno, err.strerror, str(path)).with_traceback(err.__traceback__) \
+        from None
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Remove ``path``'s temporaries (``.NAME.XXXXXXXX.EXT.part``) older than STALE_TEMPORARY_S.
+
+    Only that target's: other targets' temporaries, and recent ones (a live writer's), stay.
+    """
+    name = re.compile(re.escape(f".{path.stem}.") + r"[a-z0-9_]+"
+                      + re.escape(f"{path.suffix}.part"))
+    cutoff = time.time() - STALE_TEMPORARY_S
+    with os.scandir(path.parent) as entries:
+        for entry in entries:
+            if not name.fullmatch(entry.name):
+                continue
+            with contextlib.suppress(OSError):  # gone meanwhile, or not ours to remove
+                st = entry.stat(follow_symlinks=False)
+                if stat.S_ISREG(st.st_mode) and st.st_mtime < cutoff:
+                    os.unlink(entry.path)
+
+
+class _Terminated(BaseException):
+    """A terminating signal arrived inside :func:`_signals_unwind` (``args[0]``: its number)."""
+
+
+def _raise_terminated(signum, frame):
+    raise _Terminated(signum)
+
+
+@contextlib.contextmanager
+def _signals_unwind():
+    """While the block runs, SIGTERM and SIGHUP unwind it (``finally`` clauses run), then kill
+    the process with the same signal, as if it had arrived unhandled.
+
+    Only signals left at their default action, and only in the main thread (where Python runs
+    signal handlers), are taken; a program's own handlers are left alone. Nested blocks leave
+    the signal to the outermost.
+    """
+    taken = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in _TERMINATING:
+            if signal.getsignal(sig) is signal.SIG_DFL:
+                taken[sig] = signal.signal(sig, _raise_terminated)
+    try:
+        yield
+    except _Terminated as t:
+        if not taken:  # an outer block took the signal: let it unwind further
+            raise
+        signum = t.args[0]
+    else:
+        signum = None
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for sig, old in taken.items():
+            signal.signal(sig, old)
+    if signum is not None:
+        os.kill(os.getpid(), signum)  # now at its default action: the process ends here
+        raise SystemExit(128 + signum)  # (only if the signal is blocked in this thread)
 
 
 def _new_file_mode(path: Path) -> int:
@@ -182,8 +270,16 @@ def read_exr_channels(path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise ImageFileError(f"{path}: no such file")
+    unreadable = f"{path}: cannot read OpenEXR file: truncated or corrupt"
     try:
+        head = OpenEXR.File(str(path), header_only=True)
+        listed = [{c.name for c in head.header(i)["channels"]} for i in range(len(head.parts))]
         f = OpenEXR.File(str(path), separate_channels=True)
+        # On unreadable pixels OpenEXR warns on stderr and returns fewer parts or channels.
+        got = [set(f.channels(i)) for i in range(len(f.parts))]
+        if got != listed:
+            raise ImageFileError(f"{unreadable} (the pixels of {sum(map(len, listed))} "
+                                 "channel(s) in its header could not all be read)")
         out = {}
         for i in range(len(f.parts)):
             for name, ch in f.channels(i).items():
@@ -191,7 +287,7 @@ def read_exr_channels(path) -> dict[str, np.ndarray]:
     except ImageFileError:
         raise
     except Exception as e:  # OpenEXR raises RuntimeError on truncated or foreign files
-        raise ImageFileError(f"{path}: cannot read OpenEXR file ({e})") from e
+        raise ImageFileError(f"{unreadable} ({e})") from e
     return out
 
 
@@ -219,8 +315,9 @@ def _exr_rgba(path, layer: str | None) -> np.ndarray:
 
 
 def _read_raw(path, *, layer: str | None = None) -> tuple[np.ndarray, bool]:
-    """(H, W, C) float64 samples scaled to [0, 1] for integer files, and whether it is an
-    integer (display-referred) format. No colour decoding."""
+    """(H, W, C) samples and whether the format is an integer (display-referred) one. No colour
+    decoding. Integer samples come scaled to [0, 1] in float64 (for an exact decode; callers
+    return float32); float samples in :func:`_policy_float`'s dtype."""
     path = Path(path)
     suffix = path.suffix.lower()
     if not path.is_file():
@@ -238,14 +335,15 @@ def _read_raw(path, *, layer: str | None = None) -> tuple[np.ndarray, bool]:
         arr = _decoded(path, "TIFF", tifffile.imread)
         if np.issubdtype(arr.dtype, np.integer):
             return arr.astype(np.float64) / np.iinfo(arr.dtype).max, True
-        return arr.astype(np.float64), False
+        return _policy_float(arr), False
     if suffix in _EXR_EXT:
-        return _exr_rgba(path, layer).astype(np.float64), False
+        return _exr_rgba(path, layer), False
     if suffix in _NPY_EXT:
         arr = _decoded(path, ".npy", lambda p: np.load(p, allow_pickle=False))
-        if not np.issubdtype(arr.dtype, np.number):
-            raise ImageFileError(f"{path}: expected numbers, got dtype {arr.dtype}")
-        return arr.astype(np.float64), False
+        problem = _dtype_problem(arr.dtype)
+        if problem:
+            raise ImageFileError(f"{path}: {problem}")
+        return _policy_float(arr), False
     raise ImageFileError(
         f"{path}: unsupported image type {suffix!r} (.png, .jpg, .tif, .exr, .npy)")
 
@@ -258,3 +356,27 @@ def _decoded(path: Path, kind: str, read) -> np.ndarray:
     except Exception as e:  # each library raises its own kinds on foreign or truncated data
         raise ImageFileError(f"{path}: cannot read {kind} ({e})") from e
     return arr[..., None] if arr.ndim == 2 else arr
+
+
+# --------------------------------------------------------------------------------------------
+# The precision policy of the readers (see difflight.io)
+# --------------------------------------------------------------------------------------------
+
+
+def _policy_float(arr: np.ndarray) -> np.ndarray:
+    """Stored numbers as the readers return them: float64 (or wider) as float64; float16,
+    bfloat16, float32, integers and booleans as float32."""
+    wide = np.issubdtype(arr.dtype, np.floating) and arr.dtype.itemsize >= 8
+    return arr.astype(np.float64 if wide else np.float32, copy=False)
+
+
+def _dtype_problem(dtype: np.dtype) -> str | None:
+    """Why an array of ``dtype`` cannot be image or G-buffer data, or None if it can."""
+    if dtype == np.dtype("V2"):
+        return ("is stored as raw 2-byte records (|V2), which is how NumPy saves bfloat16; "
+                "convert it to float32 before saving")
+    if np.issubdtype(dtype, np.complexfloating):
+        return f"must be real numbers, got dtype {dtype}"
+    if not (np.issubdtype(dtype, np.number) or dtype == np.bool_):
+        return f"must be numbers, got dtype {dtype}"
+    return None

@@ -104,11 +104,13 @@ def _fail(source: str | None, keypath: str, msg: str):
     raise SceneFileError(f"{where}{keypath}: {msg}" if keypath else f"{where}{msg}")
 
 
-def _library_error(source, keypath: str, err: Exception):
-    """Re-raise a constructor's error with its ``Class.field:`` prefix replaced by the key path."""
+def _library_error(source, keypath: str, err: Exception, files: dict | None = None):
+    """Re-raise a constructor's error with its ``Class.field:`` prefix replaced by the key path
+    (and, for a field read from a map file, ``files[field]``, the file's name)."""
     m = _LIBRARY_PREFIX.match(str(err))
     if m:
-        _fail(source, f"{keypath}.{m[1]}" if keypath else m[1], m[2])
+        note = f" (map file {files[m[1]]})" if files and m[1] in files else ""
+        _fail(source, f"{keypath}.{m[1]}" if keypath else m[1], m[2] + note)
     _fail(source, keypath, str(err))
 
 
@@ -211,7 +213,7 @@ def scene_from_dict(data: dict, *, base_dir=None, source: str | None = None) -> 
     if "material" not in data:
         _fail(source, "material", "missing (ka, kd, ks, shininess are required)")
     mat = _table(data["material"], source, "material", _MATERIAL_KEYS)
-    values = {}
+    values, files = {}, {}
     for key in _MATERIAL_KEYS:
         kp = f"material.{key}"
         if key not in mat:
@@ -226,10 +228,12 @@ def scene_from_dict(data: dict, *, base_dir=None, source: str | None = None) -> 
             values[key] = None
         else:
             values[key] = _material_value(v, source, kp, base_dir, colour=key != "shininess")
+            if isinstance(v, dict):
+                files[key] = v["file"]
     try:
         material = Material(**values)
     except (ValueError, TypeError) as e:
-        _library_error(source, "material", e)
+        _library_error(source, "material", e, files)
 
     lights_data = data.get("lights", [])
     if not isinstance(lights_data, list):
@@ -488,18 +492,14 @@ def _load(path: Path) -> dict:
     except (OSError, UnicodeDecodeError) as e:
         raise SceneFileError(f"{path}: cannot read ({e})") from e
     if suffix == ".json":
-        def no_duplicates(pairs):
-            keys = [k for k, _ in pairs]
-            dup = next((k for i, k in enumerate(keys) if k in keys[:i]), None)
-            if dup is not None:
-                raise SceneFileError(f"{path}: {dup}: duplicate key")
-            return dict(pairs)
-
         try:
-            data = json.loads(text, object_pairs_hook=no_duplicates)
+            data = json.loads(text, object_pairs_hook=_JsonObject.of)
         except json.JSONDecodeError as e:
             raise SceneFileError(f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: "
                                  f"{e.msg}") from None
+        duplicate = _duplicate_key(data, "")
+        if duplicate:
+            raise SceneFileError(f"{path}: {duplicate}: duplicate key")
     else:
         tomllib = _tomllib()
         try:
@@ -509,6 +509,34 @@ def _load(path: Path) -> dict:
     if not isinstance(data, dict):
         raise SceneFileError(f"{path}: expected a table/object at the top, got {_kind(data)}")
     return data
+
+
+class _JsonObject(dict):
+    """A JSON object that remembers its first repeated key (``duplicate``), so that the key's
+    path can be reported once the whole file is parsed (the parser's hook sees no path)."""
+
+    duplicate: str | None = None
+
+    @classmethod
+    def of(cls, pairs):
+        obj = cls(pairs)
+        if len(obj) < len(pairs):
+            keys = [k for k, _ in pairs]
+            obj.duplicate = next(k for i, k in enumerate(keys) if k in keys[:i])
+        return obj
+
+
+def _duplicate_key(value, keypath: str) -> str | None:
+    """The key path of the first repeated key in parsed JSON (outer objects first), or None."""
+    if isinstance(value, _JsonObject):
+        if value.duplicate is not None:
+            return f"{keypath}.{value.duplicate}" if keypath else value.duplicate
+        items = ((f"{keypath}.{k}" if keypath else k, v) for k, v in value.items())
+    elif isinstance(value, list):
+        items = ((f"{keypath}[{i}]", v) for i, v in enumerate(value))
+    else:
+        return None
+    return next((d for kp, v in items if (d := _duplicate_key(v, kp))), None)
 
 
 def _tomllib():

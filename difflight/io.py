@@ -7,11 +7,25 @@ Colour
     guess (``True``: the integers are linear data such as an encoded normal map; ``False``: the
     floats are sRGB-encoded).
 
+Precision (what each reader returns)
+    8- and 16-bit integer images (PNG, JPEG, integer TIFF) and half or float32 OpenEXR/TIFF
+    data come back as float32. ``.npy``/``.npz`` data keeps float64 (so does a float64 TIFF: no
+    reader loses precision); float16 and every other number type (integers, booleans) are
+    upcast to float32, exactly. NumPy stores bfloat16 as raw 2-byte records (``|V2``), which
+    no reader can tell from other bytes: such arrays are an error asking for float32. Complex
+    data is an error. ``read_image(dtype=...)`` overrides the policy. (A :class:`GBuffer` holds
+    JAX arrays: float64 stays float64 only under ``jax_enable_x64``.)
+
 Output safety
-    Every writer writes a temporary file beside the target (``.NAME.XXXX.EXT.part``), flushes it
-    to disk and only then moves it into place, so an interrupted run never leaves a truncated
-    file, and the old file stays intact if writing fails. Writers refuse to replace an existing
-    file unless ``overwrite=True`` (the CLI's ``--overwrite``).
+    Every writer writes a temporary file beside the target (``.NAME.XXXXXXXX.EXT.part``),
+    flushes it to disk and only then moves it into place, so an interrupted run never leaves a
+    truncated file, and the old file stays intact if writing fails. On an exception, Ctrl-C,
+    SIGTERM or SIGHUP the temporary is removed (the signals then end the process as they would
+    have); after SIGKILL, when nothing can run, the next write of the same target removes that
+    target's temporaries untouched for 10 minutes. Errors name the target, not the temporary.
+    Writers refuse to replace an existing file unless ``overwrite=True`` (the CLI's
+    ``--overwrite``), and refuse what they could not read back: NaN/Inf, empty images, shapes
+    other than (H, W, 3), values beyond float32's (or half's) range.
 
 G-buffers
     :func:`read_gbuffer` reads a ``.npz``, a multi-channel OpenEXR following Blender's view-layer
@@ -43,7 +57,9 @@ from ._files import (
     _PNG_EXT,
     _TIFF_EXT,
     ImageFileError,
+    _dtype_problem,
     _png_encode,
+    _policy_float,
     _read_raw,
     atomic_write,
     read_exr_channels,
@@ -118,7 +134,8 @@ def write_exr_channels(path, channels: dict, *, half: bool = False,
                              f"expected {shape} like the others")
         shape = a.shape
         # A contiguous copy of each channel: OpenEXR.File writes strided views wrongly.
-        data[name] = np.ascontiguousarray(a, dtype=np.float16 if half else np.float32)
+        data[name] = np.ascontiguousarray(
+            _narrowed(a, np.float16 if half else np.float32, f"write_exr_channels: {name!r}"))
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_write(path, overwrite=overwrite) as tmp:
         OpenEXR.File(header, data).write(str(tmp))
@@ -142,17 +159,35 @@ def write_exr(path, image, *, alpha=None, half: bool = False, overwrite: bool = 
 
 
 def _as_image(image, name: str) -> np.ndarray:
-    img = np.asarray(image, dtype=np.float64)
+    """``image`` as float64 (H, W, 3), H and W > 0, finite; else ValueError naming ``name``."""
+    img = np.asarray(image)
+    if np.iscomplexobj(img):
+        raise ValueError(f"{name}: must be real numbers, got dtype {img.dtype}")
+    img = img.astype(np.float64)
     if img.ndim != 3 or img.shape[-1] != 3:
         raise ValueError(f"{name}: expected shape (H, W, 3), got {img.shape}")
+    if img.size == 0:
+        raise ValueError(f"{name}: empty image, shape {img.shape}")
     bad = int(np.count_nonzero(~np.isfinite(img)))
     if bad:
         raise ValueError(f"{name}: has {bad} NaN/Inf values")
     return img
 
 
+def _narrowed(a, dtype, name: str) -> np.ndarray:
+    """``a`` cast to the float ``dtype``; ValueError if a finite value overflows to Inf."""
+    a = np.asarray(a)
+    with np.errstate(over="ignore"):
+        out = a.astype(dtype)
+    over = int(np.count_nonzero(np.isfinite(a) & ~np.isfinite(out)))
+    if over:
+        raise ValueError(f"{name}: {over} value(s) beyond the range of {np.dtype(dtype).name} "
+                         f"(max {np.finfo(dtype).max:.6g})")
+    return out
+
+
 def read_image(path, *, linear: bool | None = None, alpha: bool = False,
-               layer: str | None = None, dtype=np.float32):
+               layer: str | None = None, dtype=None):
     """Read an image as linear RGB, shape (H, W, 3).
 
     Args:
@@ -167,7 +202,8 @@ def read_image(path, *, linear: bool | None = None, alpha: bool = False,
         alpha: if True, return ``(rgb, alpha)`` with ``alpha`` (H, W) in [0, 1], or ``None`` if
             the file has none.
         layer: for a multi-layer EXR, the channel prefix, e.g. ``"ViewLayer.Combined"``.
-        dtype: floating dtype of the result (float32 default).
+        dtype: floating dtype of the result; ``None`` (default): the module's precision policy
+            (float32, or float64 for float64 ``.npy``/TIFF data).
 
     Grey images are repeated to three channels. Alpha is never sRGB-decoded (it is coverage) and
     colours are returned as stored: straight for PNG, premultiplied for EXR by that format's
@@ -175,10 +211,11 @@ def read_image(path, *, linear: bool | None = None, alpha: bool = False,
     mask or weight for fitting.
     """
     raw, display = _read_raw(path, layer=layer)
+    if raw.ndim != 3 or raw.shape[-1] not in (1, 2, 3, 4) or raw.size == 0:
+        raise ImageFileError(f"{path}: expected an image (H, W[, C]) with 1-4 channels and "
+                             f"H, W > 0, got shape {raw.shape}")
     c = raw.shape[-1]
-    if raw.ndim != 3 or c not in (1, 2, 3, 4):
-        raise ImageFileError(f"{path}: expected an image (H, W[, C]) with 1-4 channels, "
-                             f"got shape {raw.shape}")
+    dtype = (np.float32 if display else raw.dtype) if dtype is None else dtype
     colour = raw[..., :1].repeat(3, axis=-1) if c in (1, 2) else raw[..., :3]
     a = raw[..., -1] if c in (2, 4) else None
     if linear is False or (linear is None and display):
@@ -225,11 +262,12 @@ def _write_png_samples(path, samples: np.ndarray, *, overwrite: bool) -> None:
 def write_float_image(path, linear, *, overwrite: bool = False) -> None:
     """Write a float32 linear (H, W, 3) image: ``.npy``, ``.tif``/``.tiff`` or ``.exr``."""
     suffix = Path(path).suffix.lower()
-    if suffix in _EXR_EXT:
-        return write_exr(path, linear, overwrite=overwrite)
-    if suffix not in _NPY_EXT + _TIFF_EXT:
+    if suffix not in _NPY_EXT + _TIFF_EXT + _EXR_EXT:
         raise ValueError(f"write_float_image: unsupported extension {suffix!r} (.npy, .tif, .exr)")
-    img = np.asarray(linear, dtype=np.float32)
+    img = _narrowed(_as_image(linear, "write_float_image.linear"), np.float32,
+                    "write_float_image.linear")
+    if suffix in _EXR_EXT:
+        return write_exr(path, img, overwrite=overwrite)
     with atomic_write(path, overwrite=overwrite) as tmp:
         if suffix in _NPY_EXT:
             with open(tmp, "wb") as f:
@@ -237,8 +275,7 @@ def write_float_image(path, linear, *, overwrite: bool = False) -> None:
         else:
             import tifffile
 
-            rgb = img.ndim == 3 and img.shape[-1] == 3
-            tifffile.imwrite(tmp, img, photometric="rgb" if rgb else "minisblack")
+            tifffile.imwrite(tmp, img, photometric="rgb")
     return None
 
 
@@ -300,11 +337,13 @@ def read_gbuffer(path, *, layer: str | None = None, normal_tol: float | None = 0
     the scene's lights with ``camera.transform(scene)``), or pass ``eye=camera.eye`` to shade.
 
     Validation: every problem found is listed in one :class:`GBufferFileError`: a missing
-    channel, a shape mismatch, NaN/Inf inside the mask, normals whose length differs from 1 by
-    more than ``normal_tol`` inside the mask (count and worst length; exact zero normals are
-    allowed holes; ``None`` skips the check), negative albedo and an empty mask.
+    channel, a shape mismatch, an empty image, complex or non-numeric data, NaN/Inf inside the
+    mask or in a float mask itself, normals whose length differs from 1 by more than
+    ``normal_tol`` inside the mask (count and worst length; exact zero normals are allowed
+    holes; ``None`` skips the check), negative albedo and an empty mask.
 
-    Returns float32 arrays for EXR and folders, the stored float dtype for ``.npz``.
+    Arrays follow the module's precision policy: float32, or float64 where a ``.npz`` or
+    ``.npy`` file stores float64.
     """
     path = Path(path)
     if path.is_dir():
@@ -377,7 +416,7 @@ def _load_exr(path: Path, layer: str | None) -> dict:
             arrays["_problems"].append(
                 f"pass Mask must have one channel, got {sorted(found['Mask'])}")
         else:
-            arrays["mask"] = next(iter(found["Mask"].values())) != 0
+            arrays["mask"] = next(iter(found["Mask"].values()))  # non-zero = surface
     elif "A" in found.get("Combined", {}):
         arrays["mask"] = found["Combined"]["A"] >= _ALPHA_FULL
     return arrays
@@ -405,13 +444,16 @@ def _load_folder(path: Path) -> dict:
             arrays["_problems"].append(f"{f.name}: expected an image (H, W[, C]), got {raw.shape}")
             continue
         if key == "mask":
+            bad = int(np.count_nonzero(~np.isfinite(raw[..., 0])))
+            if bad:
+                arrays["_problems"].append(f"{f.name}: {bad} NaN/Inf value(s) in the mask")
             arrays[key] = raw[..., 0] > 0.5
         elif key == "normal" and display:
             arrays[key] = (2.0 * raw[..., :3] - 1.0).astype(np.float32)  # (n + 1) / 2 encoding
         elif key == "albedo" and display:
             arrays[key] = srgb_decode(raw[..., :3]).astype(np.float32)
         else:
-            arrays[key] = raw[..., :3].astype(np.float32)
+            arrays[key] = raw[..., :3]  # float, in the reader's precision policy
     return arrays
 
 
@@ -420,23 +462,31 @@ def _validated_gbuffer(arrays: dict, where: str, normal_tol: float | None) -> GB
     shape = arrays["normal"].shape if "normal" in arrays else None
     if shape is None and "position" in arrays:
         shape = arrays["position"].shape
+    if shape is not None and 0 in shape:
+        problems.append(f"'normal' is empty (shape {shape}): no pixel to shade")
+    for name in ("normal", "position", "albedo", "mask"):
+        dtype_problem = None if name not in arrays else _dtype_problem(arrays[name].dtype)
+        if dtype_problem:
+            problems.append(f"'{name}' {dtype_problem}")
+            del arrays[name]
     ok = {}
     for name in ("normal", "position", "albedo"):
         a = arrays.get(name)
         if a is None:
             continue
-        if not (np.issubdtype(a.dtype, np.number) or a.dtype == np.bool_):
-            problems.append(f"'{name}' must be numeric, got dtype {a.dtype}")
-        elif a.ndim < 1 or a.shape[-1] != 3:
+        if a.ndim < 1 or a.shape[-1] != 3:
             problems.append(f"'{name}' must have shape (..., 3), got {a.shape}")
         elif a.shape != shape:
             problems.append(f"'{name}' has shape {a.shape}, expected {shape} like 'normal'")
         else:
-            ok[name] = a if np.issubdtype(a.dtype, np.floating) else a.astype(np.float64)
+            ok[name] = _policy_float(a)
     mask = arrays.get("mask")
     if mask is not None:
         mask = np.asarray(mask)
-        mask = mask != 0 if mask.dtype != np.bool_ else mask
+        bad = int(np.count_nonzero(~np.isfinite(mask))) if mask.dtype != np.bool_ else 0
+        if bad:
+            problems.append(f"'mask' has {bad} NaN/Inf value(s)")
+        mask = np.nan_to_num(mask) != 0 if mask.dtype != np.bool_ else mask
         if shape is not None and mask.shape != shape[:-1]:
             problems.append(f"'mask' has shape {mask.shape}, expected {shape[:-1]}")
             mask = None
