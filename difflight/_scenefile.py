@@ -492,14 +492,21 @@ def _load(path: Path) -> dict:
     except (OSError, UnicodeDecodeError) as e:
         raise SceneFileError(f"{path}: cannot read ({e})") from e
     if suffix == ".json":
+        objects: list[_JsonObject] = []  # those with a repeated key
+
+        def hook(pairs):
+            obj = _JsonObject.of(pairs)
+            if obj.duplicate is not None:
+                objects.append(obj)
+            return obj
+
         try:
-            data = json.loads(text, object_pairs_hook=_JsonObject.of)
+            data = json.loads(text, object_pairs_hook=hook)
         except json.JSONDecodeError as e:
             raise SceneFileError(f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: "
                                  f"{e.msg}") from None
-        duplicate = _duplicate_key(data, "")
-        if duplicate:
-            raise SceneFileError(f"{path}: {duplicate}: duplicate key")
+        if objects:  # walk the parsed file (maybe large inline maps) only then
+            raise SceneFileError(f"{path}: {_duplicate_key(data, '')}: duplicate key")
     else:
         tomllib = _tomllib()
         try:

@@ -459,11 +459,10 @@ def _load_folder(path: Path) -> dict:
 
 def _validated_gbuffer(arrays: dict, where: str, normal_tol: float | None) -> GBuffer:
     problems = list(arrays.pop("_problems", []))  # the loader reports missing arrays
-    shape = arrays["normal"].shape if "normal" in arrays else None
-    if shape is None and "position" in arrays:
-        shape = arrays["position"].shape
+    first = "normal" if "normal" in arrays else "position"
+    shape = arrays[first].shape if first in arrays else None
     if shape is not None and 0 in shape:
-        problems.append(f"'normal' is empty (shape {shape}): no pixel to shade")
+        problems.append(f"'{first}' is empty (shape {shape}): no pixel to shade")
     for name in ("normal", "position", "albedo", "mask"):
         dtype_problem = None if name not in arrays else _dtype_problem(arrays[name].dtype)
         if dtype_problem:
@@ -477,7 +476,7 @@ def _validated_gbuffer(arrays: dict, where: str, normal_tol: float | None) -> GB
         if a.ndim < 1 or a.shape[-1] != 3:
             problems.append(f"'{name}' must have shape (..., 3), got {a.shape}")
         elif a.shape != shape:
-            problems.append(f"'{name}' has shape {a.shape}, expected {shape} like 'normal'")
+            problems.append(f"'{name}' has shape {a.shape}, expected {shape} like '{first}'")
         else:
             ok[name] = _policy_float(a)
     mask = arrays.get("mask")
