@@ -56,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._files import _read_raw, atomic_write, srgb_decode
 from ._fog import LinearFog
 from ._lights import AbstractLight, DirectionalLight, PointLight, SpotLight
 from ._material import Material
@@ -103,11 +104,13 @@ def _fail(source: str | None, keypath: str, msg: str):
     raise SceneFileError(f"{where}{keypath}: {msg}" if keypath else f"{where}{msg}")
 
 
-def _library_error(source, keypath: str, err: Exception):
-    """Re-raise a constructor's error with its ``Class.field:`` prefix replaced by the key path."""
+def _library_error(source, keypath: str, err: Exception, files: dict | None = None):
+    """Re-raise a constructor's error with its ``Class.field:`` prefix replaced by the key path
+    (and, for a field read from a map file, ``files[field]``, the file's name)."""
     m = _LIBRARY_PREFIX.match(str(err))
     if m:
-        _fail(source, f"{keypath}.{m[1]}" if keypath else m[1], m[2])
+        note = f" (map file {files[m[1]]})" if files and m[1] in files else ""
+        _fail(source, f"{keypath}.{m[1]}" if keypath else m[1], m[2] + note)
     _fail(source, keypath, str(err))
 
 
@@ -170,8 +173,6 @@ def _material_value(value, source, keypath: str, base_dir: Path | None, *, colou
 
 
 def _load_map(name: str, source, keypath: str, base_dir: Path | None, *, colour: bool):
-    from . import io as _io
-
     path = Path(name)
     if not path.is_absolute() and base_dir is not None:
         path = base_dir / path
@@ -181,12 +182,12 @@ def _load_map(name: str, source, keypath: str, base_dir: Path | None, *, colour:
     if not colour and suffix in (".png", ".jpg", ".jpeg", ".exr"):
         _fail(source, keypath, "a shininess map must be a one-channel .npy or .tif file")
     try:
-        raw, display = _io._read_raw(path)
+        raw, display = _read_raw(path)
     except ValueError as e:
         _fail(source, keypath, str(e))
     if suffix != ".npy" and raw.ndim == 3 and raw.shape[-1] in (2, 4):
         raw = raw[..., :-1]  # drop alpha
-    return _io.srgb_decode(raw) if display else raw
+    return srgb_decode(raw) if display else raw
 
 
 def scene_from_dict(data: dict, *, base_dir=None, source: str | None = None) -> Scene:
@@ -212,7 +213,7 @@ def scene_from_dict(data: dict, *, base_dir=None, source: str | None = None) -> 
     if "material" not in data:
         _fail(source, "material", "missing (ka, kd, ks, shininess are required)")
     mat = _table(data["material"], source, "material", _MATERIAL_KEYS)
-    values = {}
+    values, files = {}, {}
     for key in _MATERIAL_KEYS:
         kp = f"material.{key}"
         if key not in mat:
@@ -227,10 +228,12 @@ def scene_from_dict(data: dict, *, base_dir=None, source: str | None = None) -> 
             values[key] = None
         else:
             values[key] = _material_value(v, source, kp, base_dir, colour=key != "shininess")
+            if isinstance(v, dict):
+                files[key] = v["file"]
     try:
         material = Material(**values)
     except (ValueError, TypeError) as e:
-        _library_error(source, "material", e)
+        _library_error(source, "material", e, files)
 
     lights_data = data.get("lights", [])
     if not isinstance(lights_data, list):
@@ -489,18 +492,21 @@ def _load(path: Path) -> dict:
     except (OSError, UnicodeDecodeError) as e:
         raise SceneFileError(f"{path}: cannot read ({e})") from e
     if suffix == ".json":
-        def no_duplicates(pairs):
-            keys = [k for k, _ in pairs]
-            dup = next((k for i, k in enumerate(keys) if k in keys[:i]), None)
-            if dup is not None:
-                raise SceneFileError(f"{path}: {dup}: duplicate key")
-            return dict(pairs)
+        objects: list[_JsonObject] = []  # those with a repeated key
+
+        def hook(pairs):
+            obj = _JsonObject.of(pairs)
+            if obj.duplicate is not None:
+                objects.append(obj)
+            return obj
 
         try:
-            data = json.loads(text, object_pairs_hook=no_duplicates)
+            data = json.loads(text, object_pairs_hook=hook)
         except json.JSONDecodeError as e:
             raise SceneFileError(f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: "
                                  f"{e.msg}") from None
+        if objects:  # walk the parsed file (maybe large inline maps) only then
+            raise SceneFileError(f"{path}: {_duplicate_key(data, '')}: duplicate key")
     else:
         tomllib = _tomllib()
         try:
@@ -510,6 +516,34 @@ def _load(path: Path) -> dict:
     if not isinstance(data, dict):
         raise SceneFileError(f"{path}: expected a table/object at the top, got {_kind(data)}")
     return data
+
+
+class _JsonObject(dict):
+    """A JSON object that remembers its first repeated key (``duplicate``), so that the key's
+    path can be reported once the whole file is parsed (the parser's hook sees no path)."""
+
+    duplicate: str | None = None
+
+    @classmethod
+    def of(cls, pairs):
+        obj = cls(pairs)
+        if len(obj) < len(pairs):
+            keys = [k for k, _ in pairs]
+            obj.duplicate = next(k for i, k in enumerate(keys) if k in keys[:i])
+        return obj
+
+
+def _duplicate_key(value, keypath: str) -> str | None:
+    """The key path of the first repeated key in parsed JSON (outer objects first), or None."""
+    if isinstance(value, _JsonObject):
+        if value.duplicate is not None:
+            return f"{keypath}.{value.duplicate}" if keypath else value.duplicate
+        items = ((f"{keypath}.{k}" if keypath else k, v) for k, v in value.items())
+    elif isinstance(value, list):
+        items = ((f"{keypath}[{i}]", v) for i, v in enumerate(value))
+    else:
+        return None
+    return next((d for kp, v in items if (d := _duplicate_key(v, kp))), None)
 
 
 def _tomllib():
@@ -557,8 +591,6 @@ def write_scene(path, scene: Scene, *, fit: dict | None = None, overwrite: bool 
     Per-pixel material maps are written beside it as ``<stem>.<field>.npy`` and referenced by
     relative path. Refuses to replace any existing file unless ``overwrite``.
     """
-    from . import io as _io
-
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in (".json", ".toml"):
@@ -580,10 +612,10 @@ def write_scene(path, scene: Scene, *, fit: dict | None = None, overwrite: bool 
                                       "replace it")
     text = _dump_json(data) if suffix == ".json" else _dump_toml(data)
     for target, array in maps.items():
-        with _io.atomic_write(target, overwrite=overwrite) as tmp:
+        with atomic_write(target, overwrite=overwrite) as tmp:
             with open(tmp, "wb") as f:
                 np.save(f, array)
-    with _io.atomic_write(path, overwrite=overwrite) as tmp:
+    with atomic_write(path, overwrite=overwrite) as tmp:
         tmp.write_text(text, encoding="utf-8")
 
 

@@ -1,4 +1,4 @@
-"""Images, G-buffers and scene files: the only module of difflight that touches files.
+"""Images, G-buffers and scene files: the public face of every file difflight reads or writes.
 
 Colour
     The maths is linear. 8/16-bit PNG and 8-bit JPEG files are taken as sRGB-encoded and decoded
@@ -7,11 +7,25 @@ Colour
     guess (``True``: the integers are linear data such as an encoded normal map; ``False``: the
     floats are sRGB-encoded).
 
+Precision (what each reader returns)
+    8- and 16-bit integer images (PNG, JPEG, integer TIFF) and half or float32 OpenEXR/TIFF
+    data come back as float32. ``.npy``/``.npz`` data keeps float64 (so does a float64 TIFF: no
+    reader loses precision); float16 and every other number type (integers, booleans) are
+    upcast to float32, exactly. NumPy stores bfloat16 as raw 2-byte records (``|V2``), which
+    no reader can tell from other bytes: such arrays are an error asking for float32. Complex
+    data is an error. ``read_image(dtype=...)`` overrides the policy. (A :class:`GBuffer` holds
+    JAX arrays: float64 stays float64 only under ``jax_enable_x64``.)
+
 Output safety
-    Every writer writes a temporary file beside the target (``.NAME.XXXX.EXT.part``), flushes it
-    to disk and only then moves it into place, so an interrupted run never leaves a truncated
-    file, and the old file stays intact if writing fails. Writers refuse to replace an existing
-    file unless ``overwrite=True`` (the CLI's ``--overwrite``).
+    Every writer writes a temporary file beside the target (``.NAME.XXXXXXXX.EXT.part``),
+    flushes it to disk and only then moves it into place, so an interrupted run never leaves a
+    truncated file, and the old file stays intact if writing fails. On an exception, Ctrl-C,
+    SIGTERM or SIGHUP the temporary is removed (the signals then end the process as they would
+    have); after SIGKILL, when nothing can run, the next write of the same target removes that
+    target's temporaries untouched for 10 minutes. Errors name the target, not the temporary.
+    Writers refuse to replace an existing file unless ``overwrite=True`` (the CLI's
+    ``--overwrite``), and refuse what they could not read back: NaN/Inf, empty images, shapes
+    other than (H, W, 3), values beyond float32's (or half's) range.
 
 G-buffers
     :func:`read_gbuffer` reads a ``.npz``, a multi-channel OpenEXR following Blender's view-layer
@@ -22,21 +36,46 @@ Scene files
     :func:`read_scene`, :func:`write_scene`, :func:`read_fit_spec`, :func:`scene_to_dict`,
     :func:`scene_from_dict` and :func:`parameter_getter` (JSON and TOML) live in
     ``difflight._scenefile``, re-exported here.
+
+Layers
+    sRGB, :func:`atomic_write` and the decoding of one image file live in ``difflight._files``
+    (re-exported here), which imports neither this module nor ``_scenefile``; ``_scenefile``
+    imports ``_files``; this module imports both. These three are the only modules of
+    difflight that touch files.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
 import re
-import struct
-import tempfile
-import zlib
 from pathlib import Path
 
 import numpy as np
 
+from ._files import (
+    _EXR_EXT,
+    _NPY_EXT,
+    _PNG_EXT,
+    _TIFF_EXT,
+    ImageFileError,
+    _dtype_problem,
+    _png_encode,
+    _policy_float,
+    _read_raw,
+    atomic_write,
+    read_exr_channels,
+    srgb_decode,
+    srgb_encode,
+)
 from ._gbuffer import GBuffer
+from ._scenefile import (
+    SceneFileError,
+    parameter_getter,
+    read_fit_spec,
+    read_scene,
+    scene_from_dict,
+    scene_to_dict,
+    write_scene,
+)
 
 __all__ = [
     "srgb_encode",
@@ -62,271 +101,14 @@ __all__ = [
     "parameter_getter",
 ]
 
-# IEC 61966-2-1 (sRGB) constants.
-_SRGB_A = 0.055
-_SRGB_GAMMA = 2.4
-_SRGB_LINEAR_SLOPE = 12.92
-_SRGB_LINEAR_CUTOFF = 0.0031308  # in linear units
-_SRGB_ENCODED_CUTOFF = 0.04045  # in encoded units
-
-_PNG_EXT = (".png",)
-_JPEG_EXT = (".jpg", ".jpeg")
-_TIFF_EXT = (".tif", ".tiff")
-_EXR_EXT = (".exr",)
-_NPY_EXT = (".npy",)
-
-
-class ImageFileError(ValueError):
-    """An image file is missing, truncated, unreadable or of an unsupported kind."""
-
 
 class GBufferFileError(ValueError):
     """A G-buffer file is missing, unreadable or holds invalid arrays; the message lists why."""
 
 
 # --------------------------------------------------------------------------------------------
-# sRGB
-# --------------------------------------------------------------------------------------------
-
-
-def srgb_encode(linear) -> np.ndarray:
-    """Linear to sRGB-encoded, float64, values clipped to [0, 1] first.
-
-    ``e = 12.92 x`` for ``x <= 0.0031308``, else ``e = 1.055 x^(1/2.4) - 0.055``.
-    """
-    x = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    lo = _SRGB_LINEAR_SLOPE * x
-    hi = (1 + _SRGB_A) * np.power(x, 1 / _SRGB_GAMMA) - _SRGB_A
-    return np.where(x <= _SRGB_LINEAR_CUTOFF, lo, hi)
-
-
-def srgb_decode(encoded) -> np.ndarray:
-    """sRGB-encoded to linear, float64, values clipped to [0, 1] first.
-
-    ``x = e / 12.92`` for ``e <= 0.04045``, else ``x = ((e + 0.055) / 1.055)^2.4``.
-    """
-    e = np.clip(np.asarray(encoded, dtype=np.float64), 0.0, 1.0)
-    lo = e / _SRGB_LINEAR_SLOPE
-    hi = np.power((e + _SRGB_A) / (1 + _SRGB_A), _SRGB_GAMMA)
-    return np.where(e <= _SRGB_ENCODED_CUTOFF, lo, hi)
-
-
-# --------------------------------------------------------------------------------------------
-# Atomic writes
-# --------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def atomic_write(path, *, overwrite: bool = False):
-    """Yield a temporary path beside ``path``; move it to ``path`` only if the block succeeds.
-
-    The temporary file is fsynced before the move. Without ``overwrite`` the move is a hard link
-    (which fails if ``path`` appeared meanwhile) where the file system allows, so an existing
-    file is never replaced. On any exception the temporary file is removed and ``path`` is left
-    as it was.
-    """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: exists; pass overwrite=True (--overwrite) to replace it")
-    if path.is_dir():
-        raise IsADirectoryError(f"{path}: is a directory")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".part",
-                               dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp, _new_file_mode(path))  # mkstemp makes 0600; give the usual permissions
-        if overwrite:
-            os.replace(tmp, path)
-        else:
-            try:
-                os.link(tmp, path)
-            except FileExistsError:
-                raise FileExistsError(
-                    f"{path}: exists; pass overwrite=True (--overwrite) to replace it") from None
-            except OSError:  # no hard links here (e.g. some network file systems)
-                if path.exists():
-                    raise FileExistsError(
-                        f"{path}: exists; pass overwrite=True (--overwrite) to replace it"
-                    ) from None
-                os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _new_file_mode(path: Path) -> int:
-    """The replaced file's mode, or what ``open()`` would give a new file (0666 less umask)."""
-    try:
-        return path.stat().st_mode & 0o7777
-    except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        return 0o666 & ~umask
-
-
-# --------------------------------------------------------------------------------------------
-# PNG (own encoder for 8/16 bit; own decoder for 16 bit, which Pillow truncates to 8 bit)
-# --------------------------------------------------------------------------------------------
-
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples per pixel
-
-
-def _png_chunk(kind: bytes, data: bytes) -> bytes:
-    return (struct.pack(">I", len(data)) + kind + data
-            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
-
-
-def _png_encode(samples: np.ndarray, *, srgb: bool) -> bytes:
-    """PNG bytes of (H, W, C) uint8/uint16 samples, C in 1..4; 'Up' filter on every row."""
-    h, w, c = samples.shape
-    colour_type = {1: 0, 2: 4, 3: 2, 4: 6}[c]
-    depth = 16 if samples.dtype == np.uint16 else 8
-    raw = np.ascontiguousarray(samples.astype(">u2" if depth == 16 else np.uint8))
-    rows = raw.view(np.uint8).reshape(h, -1)
-    up = rows.copy()
-    up[1:] -= rows[:-1]  # uint8 arithmetic wraps modulo 256, as PNG's filters do
-    body = np.concatenate([np.full((h, 1), 2, np.uint8), up], axis=1).tobytes()
-    ihdr = struct.pack(">IIBBBBB", w, h, depth, colour_type, 0, 0, 0)
-    out = [_PNG_SIGNATURE, _png_chunk(b"IHDR", ihdr)]
-    if srgb:
-        out.append(_png_chunk(b"sRGB", b"\x00"))  # rendering intent: perceptual
-    out += [_png_chunk(b"IDAT", zlib.compress(body, 6)), _png_chunk(b"IEND", b"")]
-    return b"".join(out)
-
-
-def _png_structure(data: bytes, path) -> tuple[dict, bytes]:
-    """Check signature, chunk lengths, CRCs and IEND; return the IHDR fields and the IDAT bytes."""
-    if data[:8] != _PNG_SIGNATURE:
-        raise ImageFileError(f"{path}: not a PNG file (bad signature)")
-    pos, idat, header, ended = 8, [], None, False
-    while pos < len(data):
-        if pos + 12 > len(data):
-            break
-        (length,) = struct.unpack(">I", data[pos:pos + 4])
-        kind = data[pos + 4:pos + 8]
-        end = pos + 12 + length
-        if end > len(data):
-            break
-        body = data[pos + 8:pos + 8 + length]
-        (crc,) = struct.unpack(">I", data[end - 4:end])
-        if zlib.crc32(kind + body) & 0xFFFFFFFF != crc:
-            raise ImageFileError(f"{path}: corrupt PNG (CRC mismatch in chunk {kind!r})")
-        if kind == b"IHDR":
-            w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", body)
-            header = {"width": w, "height": h, "depth": depth, "colour_type": ctype,
-                      "interlace": interlace}
-        elif kind == b"IDAT":
-            idat.append(body)
-        elif kind == b"IEND":
-            ended = True
-            break
-        pos = end
-    if not ended:
-        raise ImageFileError(f"{path}: truncated PNG (file ends after {len(data)} bytes, "
-                             "before the IEND chunk)")
-    if header is None or header["colour_type"] not in _PNG_CHANNELS:
-        raise ImageFileError(f"{path}: corrupt PNG (missing or invalid IHDR)")
-    return header, b"".join(idat)
-
-
-def _png_unfilter(filtered: np.ndarray, kinds: np.ndarray) -> np.ndarray:
-    """Undo PNG row filters on (H, W, bpp) bytes, walking anti-diagonals (H + W - 1 steps).
-
-    Pixel (y, x) depends on its left (a), upper (b) and upper-left (c) neighbours only, all on
-    earlier anti-diagonals, so each diagonal is reconstructed in one vectorised step.
-    """
-    h, w, bpp = filtered.shape
-    rec = np.zeros((h + 1, w + 1, bpp), np.int32)  # zero row/column: neighbours outside = 0
-    f = filtered.astype(np.int32)
-    for d in range(h + w - 1):
-        ys = np.arange(max(0, d - w + 1), min(h - 1, d) + 1)
-        xs = d - ys
-        a, b, c = rec[ys + 1, xs], rec[ys, xs + 1], rec[ys, xs]
-        t = kinds[ys][:, None]
-        p = a + b - c
-        pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
-        paeth = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
-        pred = np.select([t == 1, t == 2, t == 3, t == 4], [a, b, (a + b) >> 1, paeth], 0)
-        rec[ys + 1, xs + 1] = (f[ys, xs] + pred) & 0xFF
-    return rec[1:, 1:].astype(np.uint8)
-
-
-def _png_decode16(header: dict, idat: bytes, path) -> np.ndarray:
-    h, w, c = header["height"], header["width"], _PNG_CHANNELS[header["colour_type"]]
-    if header["interlace"]:
-        raise ImageFileError(f"{path}: interlaced 16-bit PNG is not supported; save it without "
-                             "interlacing, or as a float TIFF/EXR")
-    try:
-        raw = zlib.decompress(idat)
-    except zlib.error as e:
-        raise ImageFileError(f"{path}: corrupt PNG image data ({e})") from e
-    stride = w * c * 2
-    if len(raw) != h * (stride + 1):
-        raise ImageFileError(f"{path}: truncated PNG image data ({len(raw)} bytes, expected "
-                             f"{h * (stride + 1)})")
-    rows = np.frombuffer(raw, np.uint8).reshape(h, stride + 1)
-    kinds = rows[:, 0]
-    if np.any(kinds > 4):
-        raise ImageFileError(f"{path}: corrupt PNG (row filter type {int(kinds.max())})")
-    pixels = _png_unfilter(rows[:, 1:].reshape(h, w, 2 * c), kinds)
-    return pixels.reshape(h, -1).view(">u2").reshape(h, w, c).astype(np.uint16)
-
-
-def _read_png(path) -> tuple[np.ndarray, int]:
-    """(H, W, C) integer samples and the bit depth (8 or 16)."""
-    data = Path(path).read_bytes()
-    header, idat = _png_structure(data, path)
-    if header["depth"] == 16:
-        return _png_decode16(header, idat, path), 16
-    import io as _pyio
-
-    from PIL import Image
-
-    try:
-        with Image.open(_pyio.BytesIO(data)) as im:
-            im.load()
-            if im.mode in ("P", "PA", "1", "L;4"):
-                im = im.convert("RGBA" if "transparency" in im.info or im.mode == "PA"
-                                else "RGB")
-            arr = np.asarray(im)
-    except Exception as e:  # Pillow raises OSError/SyntaxError/ValueError on bad data
-        raise ImageFileError(f"{path}: cannot decode PNG ({e})") from e
-    if arr.dtype != np.uint8:  # e.g. 16-bit grey via Pillow's "I;16"; not reached for depth 16
-        raise ImageFileError(f"{path}: unsupported PNG sample type {arr.dtype}")
-    return (arr[..., None] if arr.ndim == 2 else arr), 8
-
-
-# --------------------------------------------------------------------------------------------
 # OpenEXR (the `OpenEXR` package, 3.x API: OpenEXR.File)
 # --------------------------------------------------------------------------------------------
-
-
-def read_exr_channels(path) -> dict[str, np.ndarray]:
-    """Every channel of an OpenEXR file (all parts), as ``{name: (H, W) float32}``.
-
-    Half channels are widened to float32 exactly; UINT channels are converted to float32.
-    """
-    import OpenEXR
-
-    path = Path(path)
-    if not path.is_file():
-        raise ImageFileError(f"{path}: no such file")
-    try:
-        f = OpenEXR.File(str(path), separate_channels=True)
-        out = {}
-        for i in range(len(f.parts)):
-            for name, ch in f.channels(i).items():
-                out[name] = np.asarray(ch.pixels).astype(np.float32)
-    except ImageFileError:
-        raise
-    except Exception as e:  # OpenEXR raises RuntimeError on truncated or foreign files
-        raise ImageFileError(f"{path}: cannot read OpenEXR file ({e})") from e
-    return out
 
 
 def write_exr_channels(path, channels: dict, *, half: bool = False,
@@ -352,7 +134,8 @@ def write_exr_channels(path, channels: dict, *, half: bool = False,
                              f"expected {shape} like the others")
         shape = a.shape
         # A contiguous copy of each channel: OpenEXR.File writes strided views wrongly.
-        data[name] = np.ascontiguousarray(a, dtype=np.float16 if half else np.float32)
+        data[name] = np.ascontiguousarray(
+            _narrowed(a, np.float16 if half else np.float32, f"write_exr_channels: {name!r}"))
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_write(path, overwrite=overwrite) as tmp:
         OpenEXR.File(header, data).write(str(tmp))
@@ -370,86 +153,41 @@ def write_exr(path, image, *, alpha=None, half: bool = False, overwrite: bool = 
     write_exr_channels(path, chans, half=half, overwrite=overwrite)
 
 
-def _exr_rgba(path, layer: str | None) -> np.ndarray:
-    chans = read_exr_channels(path)
-    prefix = f"{layer}." if layer else ""
-    names = [prefix + c for c in "RGB"]
-    if all(n in chans for n in names):
-        planes = [chans[n] for n in names]
-    elif prefix + "Y" in chans:  # luminance-only file
-        planes = [chans[prefix + "Y"]] * 3
-    else:
-        raise ImageFileError(
-            f"{path}: no {'/'.join(names)} channels in this OpenEXR file; it has "
-            f"{sorted(chans)} (pass layer='...' for a multi-layer file, e.g. "
-            "layer='ViewLayer.Combined')")
-    if prefix + "A" in chans:
-        planes.append(chans[prefix + "A"])
-    return np.stack(planes, axis=-1)
-
-
 # --------------------------------------------------------------------------------------------
 # Images
 # --------------------------------------------------------------------------------------------
 
 
 def _as_image(image, name: str) -> np.ndarray:
-    img = np.asarray(image, dtype=np.float64)
+    """``image`` as float64 (H, W, 3), H and W > 0, finite; else ValueError naming ``name``."""
+    img = np.asarray(image)
+    if np.iscomplexobj(img):
+        raise ValueError(f"{name}: must be real numbers, got dtype {img.dtype}")
+    img = img.astype(np.float64)
     if img.ndim != 3 or img.shape[-1] != 3:
         raise ValueError(f"{name}: expected shape (H, W, 3), got {img.shape}")
+    if img.size == 0:
+        raise ValueError(f"{name}: empty image, shape {img.shape}")
     bad = int(np.count_nonzero(~np.isfinite(img)))
     if bad:
         raise ValueError(f"{name}: has {bad} NaN/Inf values")
     return img
 
 
-def _read_raw(path, *, layer: str | None = None) -> tuple[np.ndarray, bool]:
-    """(H, W, C) float64 samples scaled to [0, 1] for integer files, and whether it is an
-    integer (display-referred) format. No colour decoding."""
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if not path.is_file():
-        raise ImageFileError(f"{path}: no such file")
-    if suffix in _PNG_EXT:
-        arr, depth = _read_png(path)
-        return arr.astype(np.float64) / (2**depth - 1), True
-    if suffix in _JPEG_EXT:
-        import imageio.v3 as iio
-
-        try:
-            arr = np.asarray(iio.imread(path))
-        except Exception as e:
-            raise ImageFileError(f"{path}: cannot decode JPEG ({e})") from e
-        arr = arr[..., None] if arr.ndim == 2 else arr
-        return arr.astype(np.float64) / 255.0, True
-    if suffix in _TIFF_EXT:
-        import tifffile
-
-        try:
-            arr = np.asarray(tifffile.imread(path))
-        except Exception as e:
-            raise ImageFileError(f"{path}: cannot read TIFF ({e})") from e
-        arr = arr[..., None] if arr.ndim == 2 else arr
-        if np.issubdtype(arr.dtype, np.integer):
-            return arr.astype(np.float64) / np.iinfo(arr.dtype).max, True
-        return arr.astype(np.float64), False
-    if suffix in _EXR_EXT:
-        return _exr_rgba(path, layer).astype(np.float64), False
-    if suffix in _NPY_EXT:
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except Exception as e:
-            raise ImageFileError(f"{path}: cannot read .npy ({e})") from e
-        arr = arr[..., None] if arr.ndim == 2 else arr
-        if not np.issubdtype(arr.dtype, np.number):
-            raise ImageFileError(f"{path}: expected numbers, got dtype {arr.dtype}")
-        return arr.astype(np.float64), False
-    raise ImageFileError(
-        f"{path}: unsupported image type {suffix!r} (.png, .jpg, .tif, .exr, .npy)")
+def _narrowed(a, dtype, name: str) -> np.ndarray:
+    """``a`` cast to the float ``dtype``; ValueError if a finite value overflows to Inf."""
+    a = np.asarray(a)
+    with np.errstate(over="ignore"):
+        out = a.astype(dtype)
+    over = int(np.count_nonzero(np.isfinite(a) & ~np.isfinite(out)))
+    if over:
+        raise ValueError(f"{name}: {over} value(s) beyond the range of {np.dtype(dtype).name} "
+                         f"(max {np.finfo(dtype).max:.6g})")
+    return out
 
 
 def read_image(path, *, linear: bool | None = None, alpha: bool = False,
-               layer: str | None = None, dtype=np.float32):
+               layer: str | None = None, dtype=None):
     """Read an image as linear RGB, shape (H, W, 3).
 
     Args:
@@ -464,7 +202,8 @@ def read_image(path, *, linear: bool | None = None, alpha: bool = False,
         alpha: if True, return ``(rgb, alpha)`` with ``alpha`` (H, W) in [0, 1], or ``None`` if
             the file has none.
         layer: for a multi-layer EXR, the channel prefix, e.g. ``"ViewLayer.Combined"``.
-        dtype: floating dtype of the result (float32 default).
+        dtype: floating dtype of the result; ``None`` (default): the module's precision policy
+            (float32, or float64 for float64 ``.npy``/TIFF data).
 
     Grey images are repeated to three channels. Alpha is never sRGB-decoded (it is coverage) and
     colours are returned as stored: straight for PNG, premultiplied for EXR by that format's
@@ -472,10 +211,11 @@ def read_image(path, *, linear: bool | None = None, alpha: bool = False,
     mask or weight for fitting.
     """
     raw, display = _read_raw(path, layer=layer)
+    if raw.ndim != 3 or raw.shape[-1] not in (1, 2, 3, 4) or raw.size == 0:
+        raise ImageFileError(f"{path}: expected an image (H, W[, C]) with 1-4 channels and "
+                             f"H, W > 0, got shape {raw.shape}")
     c = raw.shape[-1]
-    if raw.ndim != 3 or c not in (1, 2, 3, 4):
-        raise ImageFileError(f"{path}: expected an image (H, W[, C]) with 1-4 channels, "
-                             f"got shape {raw.shape}")
+    dtype = (np.float32 if display else raw.dtype) if dtype is None else dtype
     colour = raw[..., :1].repeat(3, axis=-1) if c in (1, 2) else raw[..., :3]
     a = raw[..., -1] if c in (2, 4) else None
     if linear is False or (linear is None and display):
@@ -522,11 +262,12 @@ def _write_png_samples(path, samples: np.ndarray, *, overwrite: bool) -> None:
 def write_float_image(path, linear, *, overwrite: bool = False) -> None:
     """Write a float32 linear (H, W, 3) image: ``.npy``, ``.tif``/``.tiff`` or ``.exr``."""
     suffix = Path(path).suffix.lower()
-    if suffix in _EXR_EXT:
-        return write_exr(path, linear, overwrite=overwrite)
-    if suffix not in _NPY_EXT + _TIFF_EXT:
+    if suffix not in _NPY_EXT + _TIFF_EXT + _EXR_EXT:
         raise ValueError(f"write_float_image: unsupported extension {suffix!r} (.npy, .tif, .exr)")
-    img = np.asarray(linear, dtype=np.float32)
+    img = _narrowed(_as_image(linear, "write_float_image.linear"), np.float32,
+                    "write_float_image.linear")
+    if suffix in _EXR_EXT:
+        return write_exr(path, img, overwrite=overwrite)
     with atomic_write(path, overwrite=overwrite) as tmp:
         if suffix in _NPY_EXT:
             with open(tmp, "wb") as f:
@@ -534,8 +275,7 @@ def write_float_image(path, linear, *, overwrite: bool = False) -> None:
         else:
             import tifffile
 
-            rgb = img.ndim == 3 and img.shape[-1] == 3
-            tifffile.imwrite(tmp, img, photometric="rgb" if rgb else "minisblack")
+            tifffile.imwrite(tmp, img, photometric="rgb")
     return None
 
 
@@ -597,11 +337,13 @@ def read_gbuffer(path, *, layer: str | None = None, normal_tol: float | None = 0
     the scene's lights with ``camera.transform(scene)``), or pass ``eye=camera.eye`` to shade.
 
     Validation: every problem found is listed in one :class:`GBufferFileError`: a missing
-    channel, a shape mismatch, NaN/Inf inside the mask, normals whose length differs from 1 by
-    more than ``normal_tol`` inside the mask (count and worst length; exact zero normals are
-    allowed holes; ``None`` skips the check), negative albedo and an empty mask.
+    channel, a shape mismatch, an empty image, complex or non-numeric data, NaN/Inf inside the
+    mask or in a float mask itself, normals whose length differs from 1 by more than
+    ``normal_tol`` inside the mask (count and worst length; exact zero normals are allowed
+    holes; ``None`` skips the check), negative albedo and an empty mask.
 
-    Returns float32 arrays for EXR and folders, the stored float dtype for ``.npz``.
+    Arrays follow the module's precision policy: float32, or float64 where a ``.npz`` or
+    ``.npy`` file stores float64.
     """
     path = Path(path)
     if path.is_dir():
@@ -674,7 +416,7 @@ def _load_exr(path: Path, layer: str | None) -> dict:
             arrays["_problems"].append(
                 f"pass Mask must have one channel, got {sorted(found['Mask'])}")
         else:
-            arrays["mask"] = next(iter(found["Mask"].values())) != 0
+            arrays["mask"] = next(iter(found["Mask"].values()))  # non-zero = surface
     elif "A" in found.get("Combined", {}):
         arrays["mask"] = found["Combined"]["A"] >= _ALPHA_FULL
     return arrays
@@ -702,38 +444,48 @@ def _load_folder(path: Path) -> dict:
             arrays["_problems"].append(f"{f.name}: expected an image (H, W[, C]), got {raw.shape}")
             continue
         if key == "mask":
+            bad = int(np.count_nonzero(~np.isfinite(raw[..., 0])))
+            if bad:
+                arrays["_problems"].append(f"{f.name}: {bad} NaN/Inf value(s) in the mask")
             arrays[key] = raw[..., 0] > 0.5
         elif key == "normal" and display:
             arrays[key] = (2.0 * raw[..., :3] - 1.0).astype(np.float32)  # (n + 1) / 2 encoding
         elif key == "albedo" and display:
             arrays[key] = srgb_decode(raw[..., :3]).astype(np.float32)
         else:
-            arrays[key] = raw[..., :3].astype(np.float32)
+            arrays[key] = raw[..., :3]  # float, in the reader's precision policy
     return arrays
 
 
 def _validated_gbuffer(arrays: dict, where: str, normal_tol: float | None) -> GBuffer:
     problems = list(arrays.pop("_problems", []))  # the loader reports missing arrays
-    shape = arrays["normal"].shape if "normal" in arrays else None
-    if shape is None and "position" in arrays:
-        shape = arrays["position"].shape
+    first = "normal" if "normal" in arrays else "position"
+    shape = arrays[first].shape if first in arrays else None
+    if shape is not None and 0 in shape:
+        problems.append(f"'{first}' is empty (shape {shape}): no pixel to shade")
+    for name in ("normal", "position", "albedo", "mask"):
+        dtype_problem = None if name not in arrays else _dtype_problem(arrays[name].dtype)
+        if dtype_problem:
+            problems.append(f"'{name}' {dtype_problem}")
+            del arrays[name]
     ok = {}
     for name in ("normal", "position", "albedo"):
         a = arrays.get(name)
         if a is None:
             continue
-        if not (np.issubdtype(a.dtype, np.number) or a.dtype == np.bool_):
-            problems.append(f"'{name}' must be numeric, got dtype {a.dtype}")
-        elif a.ndim < 1 or a.shape[-1] != 3:
+        if a.ndim < 1 or a.shape[-1] != 3:
             problems.append(f"'{name}' must have shape (..., 3), got {a.shape}")
         elif a.shape != shape:
-            problems.append(f"'{name}' has shape {a.shape}, expected {shape} like 'normal'")
+            problems.append(f"'{name}' has shape {a.shape}, expected {shape} like '{first}'")
         else:
-            ok[name] = a if np.issubdtype(a.dtype, np.floating) else a.astype(np.float64)
+            ok[name] = _policy_float(a)
     mask = arrays.get("mask")
     if mask is not None:
         mask = np.asarray(mask)
-        mask = mask != 0 if mask.dtype != np.bool_ else mask
+        bad = int(np.count_nonzero(~np.isfinite(mask))) if mask.dtype != np.bool_ else 0
+        if bad:
+            problems.append(f"'mask' has {bad} NaN/Inf value(s)")
+        mask = np.nan_to_num(mask) != 0 if mask.dtype != np.bool_ else mask
         if shape is not None and mask.shape != shape[:-1]:
             problems.append(f"'mask' has shape {mask.shape}, expected {shape[:-1]}")
             mask = None
@@ -815,15 +567,3 @@ def write_gbuffer(path, gbuffer: GBuffer, *, layer: str = "ViewLayer",
             a = arrays[key]
             write_exr_channels(target, {c: a[..., i] for i, c in enumerate("RGB")},
                                overwrite=overwrite)
-
-
-# Scene files (re-exported; defined in ._scenefile, which imports this module lazily).
-from ._scenefile import (  # noqa: E402
-    SceneFileError,
-    parameter_getter,
-    read_fit_spec,
-    read_scene,
-    scene_from_dict,
-    scene_to_dict,
-    write_scene,
-)

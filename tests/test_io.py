@@ -6,9 +6,11 @@ second readers and writers, and a naive per-byte PNG filter implementation writt
 
 from __future__ import annotations
 
+import ast
 import os
 import struct
 import zlib
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -17,9 +19,34 @@ import pytest
 import tifffile
 
 import difflight as dl
-from difflight import io
+from difflight import _files, io
 
 RNG = np.random.default_rng(7)
+
+
+def _difflight_imports(module) -> set[str]:
+    """The difflight modules that ``module``'s source imports anywhere (functions included)."""
+    tree = ast.parse(Path(module.__file__).read_text(encoding="utf-8"))
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            found |= {node.module} if node.module else {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("difflight"):
+            found.add(node.module.removeprefix("difflight").lstrip(".") or "difflight")
+        elif isinstance(node, ast.Import):
+            found |= {a.name.removeprefix("difflight.") for a in node.names
+                      if a.name.startswith("difflight.")}
+    return found
+
+
+def test_file_modules_stand_in_layers():
+    # _files <- _scenefile <- io: no module imports one above it, not even lazily.
+    from difflight import _scenefile
+
+    assert not {"io", "_scenefile"} & _difflight_imports(_files)
+    assert "io" not in _difflight_imports(_scenefile)
+    assert {"_files", "_scenefile"} <= _difflight_imports(io)
+    assert io.read_scene is _scenefile.read_scene and io.atomic_write is _files.atomic_write
 
 
 # --------------------------------------------------------------------------------------------
@@ -29,8 +56,8 @@ RNG = np.random.default_rng(7)
 
 def test_srgb_published_constants():
     # IEC 61966-2-1: a = 0.055, gamma = 2.4, slope 12.92, cut-offs 0.0031308 / 0.04045.
-    assert (io._SRGB_A, io._SRGB_GAMMA, io._SRGB_LINEAR_SLOPE) == (0.055, 2.4, 12.92)
-    assert (io._SRGB_LINEAR_CUTOFF, io._SRGB_ENCODED_CUTOFF) == (0.0031308, 0.04045)
+    assert (_files._SRGB_A, _files._SRGB_GAMMA, _files._SRGB_LINEAR_SLOPE) == (0.055, 2.4, 12.92)
+    assert (_files._SRGB_LINEAR_CUTOFF, _files._SRGB_ENCODED_CUTOFF) == (0.0031308, 0.04045)
     # Widely tabulated values: 8-bit 128 -> 0.2158605 linear; 18 % grey -> 0.4613561 encoded;
     # the linear segment's ends; the end points.
     np.testing.assert_allclose(io.srgb_decode(128 / 255), 0.21586050011389923, rtol=1e-12)
@@ -115,7 +142,7 @@ def _naive_png(samples: np.ndarray, filters) -> bytes:
             + chunk(b"IDAT", zlib.compress(bytes(out))) + chunk(b"IEND", b""))
 
 
-@pytest.mark.parametrize("channels", [1, 3, 4])
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
 def test_png16_decoder_all_filter_types(tmp_path, channels):
     # random rows, and rows of bytes 0..4, where Paeth's tie between b and c matters
     small = RNG.integers(0, 5, size=(8, 7, channels, 2))
@@ -126,10 +153,32 @@ def test_png16_decoder_all_filter_types(tmp_path, channels):
     rgb, alpha = io.read_image(path, linear=True, alpha=True, dtype=np.float64)
     colour = samples[..., :3] if channels >= 3 else np.repeat(samples[..., :1], 3, axis=-1)
     np.testing.assert_array_equal(rgb, colour / 65535.0)
-    if channels == 4:
-        np.testing.assert_array_equal(alpha, samples[..., 3] / 65535.0)
+    if channels in (2, 4):
+        np.testing.assert_array_equal(alpha, samples[..., -1] / 65535.0)
     else:
         assert alpha is None
+
+
+@pytest.mark.parametrize("channels", [1, 3, 4])
+def test_png16_is_not_truncated_to_8_bits(tmp_path, channels):
+    # Samples that differ only in their low byte: an 8-bit reader or writer merges them.
+    high = RNG.integers(0, 256, size=(5, 6, channels))
+    samples = (high * 256 + RNG.integers(1, 256, size=high.shape)).astype(np.uint16)
+    path = tmp_path / "w.png"
+    path.write_bytes(_naive_png(samples, filters=[0]))
+    back = io.read_image(path, linear=True, alpha=True, dtype=np.float64)
+    planes = np.concatenate([back[0], back[1][..., None]], -1) if channels == 4 else back[0]
+    np.testing.assert_array_equal(planes * 65535.0, np.broadcast_to(samples, planes.shape))
+    # the writer: IHDR says 16 bits and the samples read back are not 8-bit values widened
+    x = RNG.uniform(size=(9, 11, 3))
+    io.write_png(tmp_path / "x.png", x, bits=16)
+    data = (tmp_path / "x.png").read_bytes()
+    assert data[24] == 16  # IHDR bit depth (signature 8, length 4, type 4, width 4, height 4)
+    assert list(_png_chunk_offsets(data)) == [b"IHDR", b"sRGB", b"IDAT", b"IEND"]
+    got = io.read_image(tmp_path / "x.png", linear=True, dtype=np.float64) * 65535.0
+    want = np.round(io.srgb_encode(x) * 65535.0)
+    np.testing.assert_array_equal(got, want)
+    assert np.count_nonzero(want % 257) > want.size // 2
 
 
 def test_png8_alpha_is_not_srgb_decoded(tmp_path):
@@ -174,13 +223,26 @@ def test_truncated_png_is_reported(tmp_path, bits):
         io.read_image(path)
 
 
-def test_corrupt_png_crc_is_reported(tmp_path):
+def _png_chunk_offsets(data: bytes) -> dict:
+    """{chunk type: (offset of its data, length)} of a PNG, read with struct (independently)."""
+    out, pos = {}, 8
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos:pos + 4])
+        out.setdefault(data[pos + 4:pos + 8], (pos + 8, length))
+        pos += 12 + length
+    return out
+
+
+@pytest.mark.parametrize("where, message", [("crc", "IDAT: CRC error"), ("data", "corrupt PNG"),
+                                            ("type", "corrupt PNG")])
+def test_corrupt_png_is_reported(tmp_path, where, message):
     path = tmp_path / "c.png"
     io.write_png(path, RNG.uniform(size=(4, 4, 3)))
     data = bytearray(path.read_bytes())
-    data[40] ^= 0xFF  # inside IDAT (after signature 8 + IHDR 25 + sRGB 13 bytes)
+    start, length = _png_chunk_offsets(bytes(data))[b"IDAT"]
+    data[{"crc": start + length, "data": start + length // 2, "type": start - 2}[where]] ^= 0xFF
     path.write_bytes(bytes(data))
-    with pytest.raises(io.ImageFileError, match="CRC mismatch"):
+    with pytest.raises(io.ImageFileError, match=rf"c\.png: .*{message}"):
         io.read_image(path)
 
 
