@@ -532,6 +532,11 @@ def fit_batch(
     show = None if progress is False or progress is None else progress
     check_settings(rtol=rtol, atol=atol, learning_rate=learning_rate)
     problems, rejected = _set_up(scene_list, obs_list, free, constraints, jacobian)
+    if rejected:
+        first = next(iter(rejected.values()))
+        _warnings.warn(f"fit_batch: problem(s) {sorted(rejected)[:10]} could not be set up and "
+                       f"are not solved (the others are), e.g. {first}", UserWarning,
+                       stacklevel=2)
     problems = _pad_compacted(problems, scene_list)
     dynamic, static = _check_stackable(problems)
     mesh = batch_mesh() if mesh is None else mesh

@@ -446,18 +446,20 @@ def analyse(problem: Problem, u, *, rtol: float | None = None, state=None, finis
     return np.sqrt(var), tuple(msgs), cond, float(np.sqrt(sigma2)), rss, reachable
 
 
-def stall_message(u0, u, steps: int, rss: float, reachable: float) -> str | None:
+def stall_message(u0, u, steps: int, rss: float, reachable: float, rtol: float,
+                  atol: float) -> str | None:
     """Why a solve that optimistix calls successful is not a solution, or ``None``.
 
-    Two signs, both of a solve that stopped where it started or far from a stationary point:
-    no parameter moved in ``steps >= 1`` steps although the loss is not already ~0; or one
-    Gauss-Newton step from the final point (``reachable``, from :func:`analyse`) predicts less
-    than half the final ``sum r^2``. At a minimum the prediction equals ``rss``; a converged
-    noisy fit never triggers either.
+    Only when one Gauss-Newton step from the final point (``reachable``, from
+    :func:`analyse`) would lower the loss ``0.5 sum r^2`` by more than the solver's own
+    tolerance ``atol + rtol * loss`` (a fit at its noise floor is never flagged), two signs of a
+    solve that stopped where it started or far from a stationary point: no parameter moved in
+    ``steps >= 1`` steps; or that step predicts less than half the final ``sum r^2``. At a
+    minimum the prediction equals ``rss``.
     """
-    if not rss > 0:
+    if not 0.5 * (rss - reachable) > atol + rtol * 0.5 * rss:
         return None
-    if steps >= 1 and np.array_equal(np.asarray(u0), np.asarray(u)) and reachable < rss:
+    if steps >= 1 and np.array_equal(np.asarray(u0), np.asarray(u)):
         return (f"no parameter moved in {steps} step(s), and the loss {0.5 * rss:.3g} is not "
                 f"a minimum (one Gauss-Newton step predicts {0.5 * reachable:.3g}): the start "
                 "is probably where the image does not depend on the free parameters (a light "
@@ -676,7 +678,7 @@ def fit(
         problem, u, rtol=identifiability_rtol, state=state if steps else None, finish=finish)
     stalled = None
     if bool(result == optx.RESULTS.successful):
-        stalled = stall_message(u0, u, steps, rss, reachable)
+        stalled = stall_message(u0, u, steps, rss, reachable, rtol, atol)
         if stalled is not None:
             _warnings.warn(f"fit: {stalled}", StalledFitWarning, stacklevel=2)
             if throw:

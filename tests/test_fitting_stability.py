@@ -71,7 +71,10 @@ def test_degenerate_start_gives_no_nan(x64, case):
         free = lambda s: (s.lights[1].inner_angle, s.lights[1].outer_angle)
         constraints = {"lights[1].inner_angle": "none", "lights[1].outer_angle": "none"}
     else:
+        # kd = 0 is the boundary of the default constraint (>= 0): refused clearly (next
+        # test); without the constraint the solve is plain.
         start, free = _scene(kd=(0.0, 0.0, 0.0)), lambda s: s.material.kd
+        constraints = {"material.kd": "none"}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", fitting.IdentifiabilityWarning)
         result = fitting.fit(start, fitting.Observation(gb, target), free, max_steps=60,
@@ -89,6 +92,7 @@ def test_degenerate_start_gives_no_nan(x64, case):
         (dict(shininess=1.0), lambda s: s.material.shininess, "material.shininess"),
         (dict(spot_inner=0.4, spot_outer=0.4),
          lambda s: (s.lights[1].inner_angle, s.lights[1].outer_angle), "inner_angle"),
+        (dict(kd=(0.0, 0.0, 0.0)), lambda s: s.material.kd, "material.kd"),
     ],
 )
 def test_start_on_a_constraint_boundary_is_refused_clearly(x64, kwargs, free, match):

@@ -157,9 +157,10 @@ def build(scene, gbuffer, dtype):
     fog = scene["fog"]
     s, g = to_dl(dict(scene, fog=None), gbuffer, dtype)
     if fog is not None:
-        f = dl.LinearFog(jnp.asarray(fog["color"], s.global_ambient.dtype), 0.0, 1.0)
-        f = eqx.tree_at(lambda f: (f.near, f.far), f, (jnp.asarray(fog["near"], f.near.dtype),
-                                                       jnp.asarray(fog["far"], f.far.dtype)))
+        dt = s.global_ambient.dtype
+        f = dl.LinearFog(jnp.asarray(fog["color"], dt), 0.0, 1.0)
+        f = eqx.tree_at(lambda f: (f.near, f.far), f, (jnp.asarray(fog["near"], dt),
+                                                       jnp.asarray(fog["far"], dt)))
         s = dl.Scene(s.lights, s.material, s.global_ambient, fog=f, specular=s.specular)
     return s, g
 
@@ -195,8 +196,8 @@ def _value_and_grads(scene, normal, position, eye, mask):
 _shade = eqx.filter_jit(dl.shade)
 
 
-def _eye():
-    return jnp.zeros(3, jnp.result_type(float))
+def _eye(dtype=None):
+    return jnp.zeros(3, dtype or jnp.result_type(float))
 
 
 # --------------------------------------------------------------------------------------------
@@ -208,7 +209,7 @@ def _eye():
 @given(case=scenes(tie=TIE_FOG_TO_BLINN))
 def test_values_and_gradients_are_finite(dtype, case):
     scene, gbuffer = build(*case, dtype)
-    image, grads = _value_and_grads(scene, gbuffer.normal, gbuffer.position, _eye(),
+    image, grads = _value_and_grads(scene, gbuffer.normal, gbuffer.position, _eye(dtype),
                                     gbuffer.mask)
     assert image.dtype == dtype
     assert bool(jnp.all(jnp.isfinite(image)))
