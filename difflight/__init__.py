@@ -11,7 +11,18 @@ from ._lights import DirectionalLight as DirectionalLight
 from ._lights import PointLight as PointLight
 from ._lights import SpotLight as SpotLight
 from ._material import Material as Material
+from ._mesh import Mesh as Mesh
+from ._mesh import Texture as Texture
+from ._mesh import vertex_normals as vertex_normals
+from ._perspective import PerspectiveCamera as PerspectiveCamera
+from ._raster import Fragments as Fragments
+from ._raster import barycentrics as barycentrics
+from ._raster import interpolate as interpolate
+from ._raster import interpolate_attribute as interpolate_attribute
+from ._raster import rasterize as rasterize
 from ._scene import Scene as Scene
 from ._shade import shade as shade
+from ._shade_mesh import SHADING_MODELS as SHADING_MODELS
+from ._shade_mesh import shade_mesh as shade_mesh
 
 __version__ = "0.1.0"

@@ -6,6 +6,7 @@ import equinox as eqx
 from jaxtyping import Array, Float
 
 from ._checks import as_float, check_last_axis, check_nonnegative
+from ._mesh import Texture
 
 __all__ = ["Material"]
 
@@ -20,6 +21,9 @@ class Material(eqx.Module):
     ``kd`` may be ``None``: then the G-buffer's ``albedo`` is ``K_d``. Exactly one of the two must
     be given, so each coefficient has one source of truth (:func:`difflight.shade` raises
     otherwise).
+
+    On a mesh (:func:`difflight.shade_mesh` only) a field may also be a per-vertex array
+    ``(V, c)`` or a :class:`difflight.Texture` (3 channels, 1 for ``shininess``).
     """
 
     ka: Float[Array, "*#b c"] | Float[Array, ""]
@@ -34,14 +38,28 @@ class Material(eqx.Module):
             if value is None and name == "kd":
                 values[name] = None
                 continue
+            if isinstance(value, Texture):
+                values[name] = _texture(value, f"Material.{name}", 3)
+                continue
             arr = as_float(value, f"Material.{name}")
             check_last_axis(arr, f"Material.{name}", (1, 3),
                             "a scalar, an RGB triple (3,) or a map (..., 1) / (..., 3)")
             check_nonnegative(arr, f"Material.{name}")
             values[name] = arr
-        ns = as_float(shininess, "Material.shininess")
-        check_last_axis(ns, "Material.shininess", (1,), "a scalar or a map (..., 1)")
-        check_nonnegative(ns, "Material.shininess")
+        if isinstance(shininess, Texture):
+            ns = _texture(shininess, "Material.shininess", 1)
+        else:
+            ns = as_float(shininess, "Material.shininess")
+            check_last_axis(ns, "Material.shininess", (1,), "a scalar or a map (..., 1)")
+            check_nonnegative(ns, "Material.shininess")
         self.ka, self.kd, self.ks, self.emissive = (
             values["ka"], values["kd"], values["ks"], values["emissive"])
         self.shininess = ns
+
+
+def _texture(texture: Texture, name: str, channels: int) -> Texture:
+    if texture.channels not in (1, channels):
+        raise ValueError(f"{name}: expected a texture of {channels} channel(s), got "
+                         f"{texture.channels}")
+    check_nonnegative(texture.texels, f"{name}.texels")
+    return texture

@@ -827,3 +827,7 @@ from ._scenefile import (  # noqa: E402
     scene_to_dict,
     write_scene,
 )
+
+# Mesh files (re-exported; defined in ._meshio, through trimesh).
+__all__ += ["read_mesh", "write_mesh", "MeshFileError"]
+from ._meshio import MeshFileError, read_mesh, write_mesh  # noqa: E402
