@@ -23,6 +23,8 @@ from ._raster import rasterize as rasterize
 from ._scene import Scene as Scene
 from ._shade import shade as shade
 from ._shade_mesh import SHADING_MODELS as SHADING_MODELS
+from ._shade_mesh import face_gbuffer as face_gbuffer
 from ._shade_mesh import shade_mesh as shade_mesh
+from ._shade_mesh import vertex_gbuffer as vertex_gbuffer
 
 __version__ = "0.1.0"

@@ -21,6 +21,7 @@ from ._maps import map_conditioning as map_conditioning
 from ._maps import render_images as render_images
 from ._maps_problem import MapsTestProblem as MapsTestProblem
 from ._maps_problem import maps_test_problem as maps_test_problem
+from ._mesh_fit import MeshObservation as MeshObservation
 from ._params import CONSTRAINT_NAMES as CONSTRAINT_NAMES
 from ._params import AbstractConstraint as AbstractConstraint
 from ._params import AtMost as AtMost

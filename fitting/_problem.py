@@ -121,6 +121,11 @@ class Observation(eqx.Module):
         self.eye = jnp.asarray(eye_arr, dtype)
         self.lights = lights
 
+    def render(self, scene: dl.Scene) -> Array:
+        """The image this observation predicts for ``scene`` (subclasses, e.g.
+        :class:`fitting.MeshObservation`, shade otherwise)."""
+        return dl.shade(scene, self.gbuffer, self.eye, nonfinite="mask")
+
     @property
     def count(self) -> int:
         """Number of residual entries that carry information (masked, non-zero weight)."""
@@ -240,8 +245,7 @@ class Problem(eqx.Module):
 
     def _residual_from_segments(self, segments: Sequence[Array]) -> Float[Array, " m"]:
         scene = self._scene_from(self._natural_from_segments(segments))
-        parts = [(o.scale * (dl.shade(_lit(scene, o.lights), o.gbuffer, o.eye, nonfinite="mask")
-                             - o.target)).ravel()
+        parts = [(o.scale * (o.render(_lit(scene, o.lights)) - o.target)).ravel()
                  for o in self.observations]
         return jnp.concatenate(parts) if len(parts) > 1 else parts[0]
 

@@ -490,3 +490,40 @@ def test_bad_mesh_files_raise_naming_the_file(tmp_path):
         dl.io.read_mesh(tmp_path / "points.xyz")
     with pytest.raises(FileNotFoundError):
         dl.io.read_mesh(tmp_path / "missing.obj")
+
+
+# --------------------------------------------------------------------------------------------
+# fitting on meshes
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shading", dl.SHADING_MODELS)
+def test_fit_on_a_mesh_recovers_material_and_light(x64, shading):
+    import fitting
+
+    mesh = icosphere(2)
+    cam = camera(eye=(0.3, 0.5, 0.0), target=(0.0, 0.0, -4.0), h=20, w=24)
+    frags = dl.rasterize(mesh, cam)
+
+    def scene(kd, ks, shininess, position):
+        light = dl.PointLight(position=position, ambient=0.05, diffuse=(0.9, 0.85, 0.8),
+                              specular=1.0, attenuation=(1.0, 0.02, 0.01))
+        return dl.Scene([light], dl.Material(ka=0.2, kd=kd, ks=ks, shininess=shininess),
+                        global_ambient=0.05)
+
+    true = scene(jnp.array([0.7, 0.4, 0.3]), jnp.array([0.5, 0.5, 0.5]), jnp.array(18.0),
+                 jnp.array([1.5, 1.8, -1.5]))
+    target = dl.shade_mesh(true, mesh, frags, cam, shading=shading)
+    obs = fitting.MeshObservation(mesh, frags, cam, target, shading=shading)
+    start = scene(jnp.array([0.5, 0.5, 0.5]), jnp.array([0.3, 0.3, 0.3]), jnp.array(10.0),
+                  jnp.array([1.0, 1.2, -1.0]))
+    np.testing.assert_allclose(np.asarray(obs.render(start)),  # the observation's own model
+                               np.asarray(dl.shade_mesh(start, mesh, frags, cam, shading=shading)),
+                               rtol=1e-12, atol=1e-14)
+    result = fitting.fit(start, obs, free=lambda s: (s.material.kd, s.material.ks,
+                                                     s.material.shininess, s.lights[0].position))
+    got = result.scene
+    for a, b in ((got.material.kd, true.material.kd), (got.material.ks, true.material.ks),
+                 (got.material.shininess, true.material.shininess),
+                 (got.lights[0].position, true.lights[0].position)):
+        np.testing.assert_allclose(np.asarray(a).ravel(), np.asarray(b).ravel(), atol=1e-5)

@@ -1,0 +1,114 @@
+"""Mesh observations: fit materials and lights to an image of a rasterized mesh.
+
+A :class:`MeshObservation` is an :class:`Observation` whose image comes from
+:func:`difflight.shade_mesh` rather than from ``shade`` on a pixel G-buffer. Visibility and the
+barycentrics are fixed when it is built (the mesh and camera are data, not unknowns), so:
+
+* ``"phong"``: the observation *is* a G-buffer observation (the interpolated view-space
+  G-buffer, interpolated once); every fitting path (compaction, Jacobian groups) applies.
+* ``"gouraud"``: the equation runs on a (V,) G-buffer of the vertices; each pixel is the
+  barycentric blend of its face's three vertex colours (a fixed (P, 3) gather and weights).
+* ``"flat"``: the equation runs on an (F,) G-buffer of the face centroids; each pixel takes
+  its face's colour.
+
+The scene's lights are in world space (the mesh's), as for ``shade_mesh``: each residual
+evaluation moves them to view space with the camera (a rigid transform, differentiable).
+Free per-vertex colours and texels (many unknowns, each pixel reading 3 vertices or 4 texels)
+are not supported yet: the dense Jacobian of :func:`fitting.fit` would be m x (3 V).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+import difflight as dl
+
+from ._problem import Observation
+
+__all__ = ["MeshObservation"]
+
+
+class MeshObservation(Observation):
+    """One image of a mesh to fit, for :func:`fitting.fit` beside G-buffer observations.
+
+    Args:
+        mesh: the :class:`difflight.Mesh` (world space).
+        fragments: ``dl.rasterize(mesh, camera)``, or ``None`` to rasterize here.
+        camera: the :class:`difflight.PerspectiveCamera` the target was seen through.
+        target: (H, W, 3) linear RGB.
+        shading: the shading model, ``"phong"``, ``"gouraud"`` or ``"flat"`` (see
+            :func:`difflight.shade_mesh`; not the specular model).
+        mask, weight, lights: as for :class:`fitting.Observation` (default mask: the pixels
+            that see the mesh).
+
+    The scene's material fields must be scalars or RGB triples (per-vertex and textured
+    material fields are not supported here yet); ``K_d`` may come from the mesh's colours.
+    """
+
+    view: dl.Camera
+    corners: Int[Array, "*p k"] | None
+    weights: Float[Array, "*p k"] | None
+    hit: Bool[Array, "*p"] | None
+    shading: str = eqx.field(static=True)
+
+    def __init__(self, mesh, fragments, camera, target, *, shading="phong", mask=None,
+                 weight=1.0, lights=None):
+        if not isinstance(mesh, dl.Mesh):
+            raise TypeError(f"MeshObservation.mesh: expected a difflight.Mesh, got "
+                            f"{type(mesh).__name__}")
+        if not isinstance(camera, dl.PerspectiveCamera):
+            raise TypeError(f"MeshObservation.camera: expected a difflight.PerspectiveCamera, "
+                            f"got {type(camera).__name__}")
+        if shading not in dl.SHADING_MODELS:
+            raise ValueError(f"MeshObservation.shading: expected one of {dl.SHADING_MODELS}, "
+                             f"got {shading!r}")
+        if fragments is None:
+            fragments = dl.rasterize(mesh, camera)
+        pixels = dl.interpolate(mesh, fragments, camera)
+        super().__init__(pixels, target, mask=mask, weight=weight, lights=lights)
+        self.view = camera.view
+        self.shading = shading
+        self.corners = self.weights = self.hit = None
+        if shading == "phong":
+            return
+        face = np.maximum(np.asarray(fragments.face), 0)
+        self.hit = jax.device_put(np.asarray(fragments.mask))
+        if shading == "gouraud":
+            self.gbuffer = dl.vertex_gbuffer(mesh, camera)
+            self.corners = jax.device_put(mesh.faces[face])
+            self.weights = dl.barycentrics(mesh, fragments, camera)
+        else:
+            self.gbuffer = dl.face_gbuffer(mesh, camera)
+            self.corners = jax.device_put(face[..., None].astype(np.int32))
+            self.weights = jnp.ones(face.shape + (1,), self.target.dtype)
+
+    def render(self, scene: dl.Scene) -> Array:
+        """``shade_mesh``'s image for ``scene`` (lights in world space), with the fixed
+        visibility and barycentrics."""
+        colours = dl.shade(self.view.transform(scene), self.gbuffer, self.eye, nonfinite="mask")
+        if self.shading == "phong":
+            return colours
+        image = jnp.einsum("...k,...kc->...c", self.weights.astype(colours.dtype),
+                           colours[self.corners])
+        background = (jnp.zeros((), colours.dtype) if scene.fog is None
+                      else jnp.asarray(scene.fog.color, colours.dtype))
+        return jnp.where(self.hit[..., None], image, background)
+
+    def compacted(self) -> MeshObservation:
+        """Only the pixels that carry information (see :meth:`Observation.compacted`)."""
+        if self.shading == "phong":
+            return super().compacted()
+        keep = np.nonzero(np.any(np.asarray(self.scale) != 0, axis=-1).ravel())[0]
+
+        def take(x):
+            a = np.asarray(x)
+            return jax.device_put(a.reshape((-1,) + a.shape[len(self.hit.shape):])[keep])
+
+        return eqx.tree_at(
+            lambda o: (o.target, o.scale, o.corners, o.weights, o.hit), self,
+            tuple(take(getattr(self, n)) for n in ("target", "scale", "corners", "weights",
+                                                    "hit")))
