@@ -104,12 +104,13 @@ def _numpy_faces(tri: np.ndarray, faces: np.ndarray, rays: np.ndarray,
 
 def _host_barycentrics(tri: np.ndarray, faces: np.ndarray, face: np.ndarray,
                        rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Float64 barycentrics and depths of the hit pixels (rays (P, 3), face (P,))."""
-    p = tri[faces[face]]
-    w = np.stack([np.einsum("pi,pi->p", rays, np.cross(p[:, (k + 1) % 3], p[:, (k + 2) % 3]))
-                  for k in range(3)], axis=-1)
+    """Float64 barycentrics and depths of the hit pixels (rays (P, 3), face (P,)): the
+    triple products of the module doc, from per-face tables gathered once per pixel."""
+    p = tri[faces]
+    cross = np.stack([np.cross(p[:, (k + 1) % 3], p[:, (k + 2) % 3]) for k in range(3)], 1)
+    w = np.einsum("pi,pki->pk", rays, cross[face])
     b = w / w.sum(-1, keepdims=True)
-    depth = -np.einsum("pk,pk->p", b, p[..., 2])
+    depth = -np.einsum("pk,pk->p", b, p[face, :, 2])
     return b, depth
 
 
@@ -174,6 +175,21 @@ def _corners(mesh: Mesh, fragments: Fragments) -> Int[Array, "H W 3"]:
     return jnp.asarray(mesh.faces)[jnp.maximum(fragments.face, 0)]
 
 
+def _face_table(mesh: Mesh, fragments: Fragments, values: Array) -> Array:
+    """Per-vertex ``values`` (V, ...) as each pixel's three corners (H, W, 3, ...): one gather
+    of a per-face table (F, 3, ...) by the face index."""
+    return values[jnp.asarray(mesh.faces)][jnp.maximum(fragments.face, 0)]
+
+
+def _weights(fragments: Fragments, rays: Array, p: Array) -> Array:
+    """Barycentrics (H, W, 3) of rays (H, W, 3) on their faces' corners p (H, W, 3, 3)."""
+    w = jnp.stack([jnp.sum(rays * jnp.cross(p[..., (k + 1) % 3, :], p[..., (k + 2) % 3, :]), -1)
+                   for k in range(3)], axis=-1)
+    total = jnp.sum(w, -1, keepdims=True)
+    ok = fragments.mask[..., None] & (total != 0)
+    return jnp.where(ok, w / jnp.where(ok, total, 1), 0)
+
+
 def barycentrics(mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera
                  ) -> Float[Array, "H W 3"]:
     """The barycentric coordinates of each pixel's ray on its face (fixed by ``fragments``),
@@ -181,13 +197,8 @@ def barycentrics(mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera
     At the rasterized mesh they equal ``fragments.barycentric``."""
     check_mesh(mesh)
     _check_fragments(fragments, _check_camera(camera))
-    p = camera.view.point(mesh.vertices)[_corners(mesh, fragments)]  # (H, W, 3, 3)
-    d = camera.rays().astype(p.dtype)
-    w = jnp.stack([jnp.sum(d * jnp.cross(p[..., (k + 1) % 3, :], p[..., (k + 2) % 3, :]), -1)
-                   for k in range(3)], axis=-1)
-    total = jnp.sum(w, -1, keepdims=True)
-    ok = fragments.mask[..., None] & (total != 0)
-    return jnp.where(ok, w / jnp.where(ok, total, 1), 0)
+    p = _face_table(mesh, fragments, camera.view.point(mesh.vertices))
+    return _weights(fragments, camera.rays().astype(p.dtype), p)
 
 
 def _blend(values: Array, corners: Array, weights: Array) -> Array:
@@ -219,15 +230,21 @@ def interpolate(mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera) -> 
     """
     check_mesh(mesh)
     _check_fragments(fragments, _check_camera(camera))
-    return _gbuffer(mesh, fragments, camera, _corners(mesh, fragments),
-                    barycentrics(mesh, fragments, camera))
+    return _gbuffer(mesh, fragments, camera)
 
 
-def _gbuffer(mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera, corners: Array,
-             b: Array) -> GBuffer:
-    position = _blend(camera.view.point(mesh.vertices), corners, b)
-    normal = _unit(_blend(camera.view.vector(mesh.normals), corners, b))
-    albedo = None if mesh.colors is None else _blend(mesh.colors, corners, b)
+def _gbuffer(mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera) -> GBuffer:
+    """The view-space G-buffer from one gather of a per-face table of positions, normals (and
+    colours)."""
+    parts = [camera.view.point(mesh.vertices), camera.view.vector(mesh.normals)]
+    if mesh.colors is not None:
+        parts.append(mesh.colors.astype(parts[0].dtype))
+    table = _face_table(mesh, fragments, jnp.concatenate(parts, axis=-1))  # (H, W, 3, 6 or 9)
+    p = table[..., :3]
+    b = _weights(fragments, camera.rays().astype(p.dtype), p)[..., None]
+    position = jnp.sum(b * p, -2)
+    normal = _unit(jnp.sum(b * table[..., 3:6], -2))
+    albedo = None if mesh.colors is None else jnp.sum(b * table[..., 6:], -2)
     return GBuffer(normal=normal, position=position, albedo=albedo, mask=fragments.mask)
 
 

@@ -171,7 +171,7 @@ def _shade_mesh_impl(scene: Scene, mesh: Mesh, fragments: Fragments, camera: Per
     if shading == "phong":
         lit = _resolved_material(view_scene, mesh, lambda x: _blend(x, corners, b),
                                  lambda: _blend(mesh.uv, corners, b), shading)
-        return shade(lit, _gbuffer(mesh, fragments, camera, corners, b), nonfinite=nonfinite)
+        return shade(lit, _gbuffer(mesh, fragments, camera), nonfinite=nonfinite)
     if shading == "gouraud":
         lit = _resolved_material(view_scene, mesh, lambda x: x, lambda: mesh.uv, shading)
         colours = shade(lit, vertex_gbuffer(mesh, camera), nonfinite=nonfinite)
