@@ -126,9 +126,10 @@ class PerspectiveCamera(eqx.Module):
         """(height, width)."""
         return (self.height, self.width)
 
-    def rays(self) -> Float[Array, "H W 3"]:
-        """View-space ray directions (H, W, 3) through the pixel centres, with ``z = -1`` (not
-        unit length: ``t * ray`` is the point at depth ``t``)."""
+    def ray_planes(self) -> tuple[Array, Array]:
+        """The view-space ray through each pixel centre as two planes ``(x, y)``, broadcastable
+        to (H, W): the direction is ``(x, y, -1)`` (``y`` is (H, 1); ``x`` is (1, W), or
+        (H, W) with skew). Cheaper than :meth:`rays` when used in arithmetic."""
         dtype = self.K.dtype
         x = jnp.arange(self.width, dtype=dtype) + 0.5
         y = jnp.arange(self.height, dtype=dtype) + 0.5
@@ -136,8 +137,14 @@ class PerspectiveCamera(eqx.Module):
         fy, cy = self.K[1, 1], self.K[1, 2]
         yc = (y[:, None] - cy) / fy
         xc = (x[None, :] - cx - s * yc) / fx
-        yc = jnp.broadcast_to(yc, xc.shape)
-        return jnp.stack([xc, -yc, -jnp.ones_like(xc)], axis=-1)
+        return xc, -yc
+
+    def rays(self) -> Float[Array, "H W 3"]:
+        """View-space ray directions (H, W, 3) through the pixel centres, with ``z = -1`` (not
+        unit length: ``t * ray`` is the point at depth ``t``)."""
+        x, y = self.ray_planes()
+        x, y = jnp.broadcast_arrays(x, y)
+        return jnp.stack([x, y, -jnp.ones_like(x)], axis=-1)
 
 
 def _check_K(K) -> Array:

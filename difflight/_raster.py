@@ -178,12 +178,18 @@ def _corners(mesh: Mesh, fragments: Fragments) -> Int[Array, "H W 3"]:
 def _face_table(mesh: Mesh, fragments: Fragments, values: Array) -> Array:
     """Per-vertex ``values`` (V, ...) as each pixel's three corners (H, W, 3, ...): one gather
     of a per-face table (F, 3, ...) by the face index."""
-    return values[jnp.asarray(mesh.faces)][jnp.maximum(fragments.face, 0)]
+    table = values[jnp.asarray(mesh.faces)]
+    return jnp.take(table, fragments.face, axis=0, mode="clip")  # -1 reads face 0
 
 
-def _weights(fragments: Fragments, rays: Array, p: Array) -> Array:
-    """Barycentrics (H, W, 3) of rays (H, W, 3) on their faces' corners p (H, W, 3, 3)."""
-    w = jnp.stack([jnp.sum(rays * jnp.cross(p[..., (k + 1) % 3, :], p[..., (k + 2) % 3, :]), -1)
+def _weights(fragments: Fragments, camera: PerspectiveCamera, p: Array) -> Array:
+    """Barycentrics (H, W, 3) of the pixels' rays on their faces' corners p (H, W, 3, 3)."""
+    x, y = (r.astype(p.dtype) for r in camera.ray_planes())
+
+    def along_ray(v):  # ray . v for v (H, W, 3), the ray (x, y, -1)
+        return x * v[..., 0] + y * v[..., 1] - v[..., 2]
+
+    w = jnp.stack([along_ray(jnp.cross(p[..., (k + 1) % 3, :], p[..., (k + 2) % 3, :]))
                    for k in range(3)], axis=-1)
     total = jnp.sum(w, -1, keepdims=True)
     ok = fragments.mask[..., None] & (total != 0)
@@ -198,7 +204,7 @@ def barycentrics(mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera
     check_mesh(mesh)
     _check_fragments(fragments, _check_camera(camera))
     p = _face_table(mesh, fragments, camera.view.point(mesh.vertices))
-    return _weights(fragments, camera.rays().astype(p.dtype), p)
+    return _weights(fragments, camera, p)
 
 
 def _blend(values: Array, corners: Array, weights: Array) -> Array:
@@ -241,7 +247,7 @@ def _gbuffer(mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera) -> GBu
         parts.append(mesh.colors.astype(parts[0].dtype))
     table = _face_table(mesh, fragments, jnp.concatenate(parts, axis=-1))  # (H, W, 3, 6 or 9)
     p = table[..., :3]
-    b = _weights(fragments, camera.rays().astype(p.dtype), p)[..., None]
+    b = _weights(fragments, camera, p)[..., None]
     position = jnp.sum(b * p, -2)
     normal = _unit(jnp.sum(b * table[..., 3:6], -2))
     albedo = None if mesh.colors is None else jnp.sum(b * table[..., 6:], -2)
