@@ -86,17 +86,19 @@ def errors(image: np.ndarray, ref: np.ndarray, covered: np.ndarray) -> tuple[flo
 def run_case(scene, mesh, cam, shading, ref, ref_mask, repeat):
     t_raster = best_time(lambda: dl.rasterize(mesh, cam).face, repeat)
     frags = dl.rasterize(mesh, cam)
-    fwd = eqx.filter_jit(lambda s: dl.shade_mesh(s, mesh, frags, cam, shading=shading),
+    # Mesh and fragments are arguments, not closed-over constants (XLA would constant-fold the
+    # gathers of constant indices at compile time, seconds per program).
+    fwd = eqx.filter_jit(lambda s, m, f: dl.shade_mesh(s, m, f, cam, shading=shading),
                          compiler_options=dl.compiler_options())
     grad = eqx.filter_jit(eqx.filter_grad(
-        lambda s: jnp.sum(dl.shade_mesh(s, mesh, frags, cam, shading=shading))),
+        lambda s, m, f: jnp.sum(dl.shade_mesh(s, m, f, cam, shading=shading))),
         compiler_options=dl.compiler_options())
     t = time.perf_counter()
-    image = np.asarray(fwd(scene))
+    image = np.asarray(fwd(scene, mesh, frags))
     compile_fwd = time.perf_counter() - t
-    t_fwd = best_time(lambda: fwd(scene), repeat)
-    jax.block_until_ready(grad(scene))
-    t_grad = best_time(lambda: grad(scene), repeat)
+    t_fwd = best_time(lambda: fwd(scene, mesh, frags), repeat)
+    jax.block_until_ready(grad(scene, mesh, frags))
+    t_grad = best_time(lambda: grad(scene, mesh, frags), repeat)
     rmse, worst = errors(image, ref, ref_mask | np.asarray(frags.mask))
     return dict(shading=shading, triangles=mesh.face_count, vertices=mesh.vertex_count,
                 size=cam.width, raster_s=t_raster, forward_s=t_fwd, gradient_s=t_grad,

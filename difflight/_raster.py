@@ -209,7 +209,8 @@ def barycentrics(mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera
 
 def _blend(values: Array, corners: Array, weights: Array) -> Array:
     """``sum_k weights[..., k] values[corners[..., k]]``: (..., c)."""
-    return jnp.einsum("...k,...kc->...c", weights, values[corners])
+    # A broadcast multiply and a sum: an einsum here becomes a batched dot, slow on XLA CPU.
+    return jnp.sum(weights[..., None] * values[corners], axis=-2)
 
 
 def interpolate_attribute(mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera,

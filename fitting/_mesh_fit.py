@@ -92,8 +92,8 @@ class MeshObservation(Observation):
         colours = dl.shade(self.view.transform(scene), self.gbuffer, self.eye, nonfinite="mask")
         if self.shading == "phong":
             return colours
-        image = jnp.einsum("...k,...kc->...c", self.weights.astype(colours.dtype),
-                           colours[self.corners])
+        image = jnp.sum(self.weights.astype(colours.dtype)[..., None] * colours[self.corners],
+                        axis=-2)
         background = (jnp.zeros((), colours.dtype) if scene.fog is None
                       else jnp.asarray(scene.fog.color, colours.dtype))
         return jnp.where(self.hit[..., None], image, background)
