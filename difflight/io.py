@@ -567,3 +567,8 @@ def write_gbuffer(path, gbuffer: GBuffer, *, layer: str = "ViewLayer",
             a = arrays[key]
             write_exr_channels(target, {c: a[..., i] for i, c in enumerate("RGB")},
                                overwrite=overwrite)
+
+
+# Mesh files (re-exported; defined in ._meshio, through trimesh).
+__all__ += ["read_mesh", "write_mesh", "MeshFileError"]
+from ._meshio import MeshFileError, read_mesh, write_mesh  # noqa: E402
