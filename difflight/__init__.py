@@ -1,6 +1,7 @@
 """difflight: a differentiable real-time lighting model for inverse shading, in JAX."""
 
 from . import scenes as scenes
+from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._camera import Camera as Camera
 from ._camera import look_at as look_at
 from ._compile import compiler_options as compiler_options

@@ -1,44 +1,191 @@
 """The ``difflight`` command: ``render`` (forward shading), ``demo`` and ``fit`` (recovery).
 
 The command line is the application layer above both packages: ``render`` uses only
-``difflight``; ``demo`` and ``fit`` import ``fitting`` when (and only when) they run.
+``difflight``; ``demo`` and ``fit`` import ``fitting`` when (and only when) they run. NumPy, JAX
+and the rest are imported inside the commands, so ``difflight --help`` and bad arguments answer
+without loading them.
+
+Exit codes: 0 done (and, for ``demo``/``fit``, converged), 1 the fit did not converge (its
+outputs are written all the same), 2 bad input or an error (one line on stderr, no traceback).
+Compiled programs are kept in JAX's persistent compilation cache (difflight/_cache.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import warnings
 from pathlib import Path
 
 __all__ = ["main", "build_parser"]
 
+EXIT_CODES = ("exit status: 0 done (demo/fit: converged), 1 the fit did not converge (outputs "
+              "are written all the same), 2 bad input or another error (one line on stderr)")
+_IMAGE_OUT = {".png": "8-bit sRGB", ".exr": "float32 linear", ".tif": "float32 linear",
+              ".tiff": "float32 linear", ".npy": "float32 linear"}
+_FLOAT_OUT = (".npy", ".tif", ".tiff", ".exr")
+_BYTES_PER_PIXEL = 160  # render's peak memory per pixel, measured at 2048 x 2048 (~0.9 GB)
 
-def _add_render(sub) -> None:
+
+class BadInput(ValueError):
+    """A command-line error, printed as one line (exit status 2)."""
+
+
+def _cache_parent() -> argparse.ArgumentParser:
+    from ._cache import ENV_VAR
+
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("compilation cache")
+    g.add_argument("--cache-dir", type=Path, default=None, metavar="DIR",
+                   help=f"keep compiled programs in DIR (default: ${ENV_VAR}, else "
+                   f"{_cache_location()})")
+    g.add_argument("--no-cache", action="store_true",
+                   help=f"compile from scratch, read and write no cache (or {ENV_VAR}=off)")
+    return p
+
+
+def _cache_location() -> str:
+    from ._cache import cache_dir_from_env
+
+    folder = cache_dir_from_env()
+    return "off" if folder is None else str(folder)
+
+
+def _add_render(sub, parents) -> None:
     p = sub.add_parser(
-        "render",
-        help="shade a built-in scene or a G-buffer file and write an sRGB PNG",
+        "render", parents=parents,
+        help="shade the built-in scene or a G-buffer file; write an image",
         description="Shade the built-in sphere-on-a-plane scene (one point, one directional and "
-        "one spot light) or a G-buffer .npz file, and write an 8-bit sRGB PNG.",
+        "one spot light), or a G-buffer file (.npz, multilayer .exr, or a folder) with the "
+        "built-in lights or a scene file, and write the image: .png 8-bit sRGB, or .exr/.tif/.npy "
+        "float32 linear.",
+        epilog=EXIT_CODES,
     )
     p.add_argument("--gbuffer", type=Path, default=None,
                    help="G-buffer: .npz (arrays normal, position (H, W, 3), optional albedo, "
-                   "mask), "
-                   "a Blender-style multilayer .exr, or a folder (normal.exr, position.exr, "
-                   "albedo.png, mask.png); view space, eye at the origin. Default: built-in scene")
+                   "mask), a Blender-style multilayer .exr, or a folder (normal.exr, "
+                   "position.exr, albedo.png, mask.png); view space, eye at the origin. "
+                   "Default: the built-in scene's")
     p.add_argument("--scene", type=Path, default=None,
-                   help="scene file (.json/.toml); --specular/--fog apply only to the built-in "
-                   "scene")
+                   help="scene file (.json/.toml) instead of the built-in lights and material; "
+                   "its fitting settings (free, constraints) are ignored")
     p.add_argument("--width", type=int, default=256, help="built-in scene width in pixels (256)")
     p.add_argument("--height", type=int, default=192, help="built-in scene height in pixels (192)")
-    p.add_argument("--specular", choices=["blinn", "phong", "none"], default="blinn",
-                   help="specular model (blinn)")
-    p.add_argument("--fog", action="store_true", help="add linear fog to the built-in scene")
+    p.add_argument("--specular", choices=["blinn", "phong", "none"], default=None,
+                   help="specular model (default: the scene's; blinn for the built-in scene)")
+    p.add_argument("--fog", action="store_true",
+                   help="add the built-in linear fog (to a --scene without fog, too)")
     p.add_argument("--output", "-o", type=Path, default=Path("render.png"),
-                   help="output image (render.png): .png is 8-bit sRGB; .exr/.tif/.npy float")
+                   help="output image (render.png): .png 8-bit sRGB; .exr, .tif, .npy float32 "
+                   "linear")
     p.add_argument("--float-output", type=Path, default=None,
-                   help="also write the linear float32 image (.npy or .tif)")
+                   help="also write the linear float32 image (.npy, .tif or .exr)")
     p.add_argument("--overwrite", action="store_true", help="replace existing output files")
     p.set_defaults(func=_render)
+
+
+def _check_render_args(args) -> None:
+    outs = [("--output", args.output, tuple(_IMAGE_OUT))]
+    if args.float_output is not None:
+        outs.append(("--float-output", args.float_output, _FLOAT_OUT))
+    for flag, out, allowed in outs:
+        if out.suffix.lower() not in allowed:
+            raise BadInput(f"{flag}: unsupported image type {out.suffix or '(none)'!r} for "
+                           f"{out} (use {', '.join(allowed)})")
+        if out.exists() and not args.overwrite:
+            raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
+    if args.gbuffer is None:
+        if args.width < 1 or args.height < 1:
+            raise BadInput(f"--width/--height: must be >= 1, got {args.width}x{args.height}")
+        _check_memory(args.height, args.width)
+
+
+def _available_bytes() -> int | None:
+    """Memory available to this process (Linux: MemAvailable), else physical memory, or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _check_memory(height: int, width: int) -> None:
+    need = height * width * _BYTES_PER_PIXEL
+    have = _available_bytes()
+    if have is not None and need > have:
+        raise BadInput(f"--width/--height: a {width}x{height} render would need about "
+                       f"{need / 1e9:.3g} GB of memory, {have / 1e9:.3g} GB are available")
+
+
+def _read_scene(path: Path, *, free=None) -> tuple:
+    """``(scene, fit_spec)`` of a scene file; the fit section is checked only when it is used.
+
+    ``free=None`` ignores the file's fit section (rendering); a list replaces the file's
+    ``free`` and drops its constraints on parameters no longer free (with a note on stderr).
+    """
+    from . import _scenefile
+
+    data = _scenefile._load(path)
+    scene = _scenefile.scene_from_dict(data, base_dir=path.parent, source=str(path))
+    if free is None:
+        return scene, None
+    if free is not True:
+        data = dict(data, free=list(free))
+        constraints = data.get("constraints", {})
+        if isinstance(constraints, dict):
+            dropped = [p for p in constraints if p not in free]
+            if dropped:
+                print(f"note: --free replaces {path}'s free list; its constraints on "
+                      f"{', '.join(dropped)} no longer apply", file=sys.stderr)
+            data["constraints"] = {p: c for p, c in constraints.items() if p in free}
+    return scene, _scenefile.fit_spec_from_dict(data, scene, source=str(path))
+
+
+def _render_inputs(args):
+    import difflight as dl
+    from difflight import io
+
+    if args.scene is not None:
+        scene, _ = _read_scene(args.scene)
+        if args.specular is not None or args.fog:
+            scene = _override(scene, args.specular, args.fog)
+    else:
+        scene = dl.scenes.demo_scene(specular=_specular(args.specular or "blinn"), fog=args.fog)
+    if args.gbuffer is None:
+        return scene, dl.scenes.sphere_on_plane(args.height, args.width)
+    gbuffer = io.read_gbuffer(args.gbuffer)
+    shape = tuple(gbuffer.shape)
+    if len(shape) != 2 and args.output.suffix.lower() != ".npy":
+        raise BadInput(f"--gbuffer: {args.gbuffer} has shape {shape}; an image needs (H, W) "
+                       "samples (write a .npy for other shapes)")
+    if 0 in shape:
+        raise BadInput(f"--gbuffer: {args.gbuffer} has no samples (shape {shape})")
+    if gbuffer.albedo is not None and args.scene is None:
+        scene = _scene_without_kd(scene)  # the built-in scene's kd yields to the albedo
+    return scene, gbuffer
+
+
+def _specular(name: str):
+    return None if name == "none" else name
+
+
+def _override(scene, specular: str | None, fog: bool):
+    import difflight as dl
+
+    new_fog = scene.fog
+    if fog and scene.fog is None:
+        new_fog = dl.scenes.demo_scene(fog=True).fog
+    elif fog:
+        print("note: --fog: the scene file has fog already; kept it", file=sys.stderr)
+    spec = scene.specular if specular is None else _specular(specular)
+    return dl.Scene(scene.lights, scene.material, scene.global_ambient, new_fog, spec)
 
 
 def _render(args) -> int:
@@ -47,30 +194,22 @@ def _render(args) -> int:
     import difflight as dl
     from difflight import io
 
-    for out in [args.output] + ([args.float_output] if args.float_output else []):
-        if out.exists() and not args.overwrite:
-            raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
-    if args.width < 1 or args.height < 1:
-        raise ValueError(f"--width/--height: must be >= 1, got {args.width}x{args.height}")
-    specular = None if args.specular == "none" else args.specular
-    if args.scene is not None:
-        scene = io.read_scene(args.scene)
-    else:
-        scene = dl.scenes.demo_scene(specular=specular, fog=args.fog)
-    if args.gbuffer is None:
-        gbuffer = dl.scenes.sphere_on_plane(args.height, args.width)
-    else:
-        gbuffer = io.read_gbuffer(args.gbuffer)
-        if gbuffer.albedo is not None and args.scene is None:
-            scene = _scene_without_kd(scene)  # the built-in scene's kd yields to the albedo
-    image = np.asarray(dl.shade(scene, gbuffer))
-    if args.output.suffix.lower() == ".png":
+    _check_render_args(args)
+    scene, gbuffer = _render_inputs(args)
+    # read_gbuffer has refused NaN/Inf inside the mask, so "mask" changes no value; unlike
+    # "raise" it compiles without a host callback, which JAX's persistent cache can store.
+    image = np.asarray(dl.shade(scene, gbuffer, nonfinite="mask"))
+    suffix = args.output.suffix.lower()
+    detail = ""
+    if suffix == ".png":
         clipped = io.write_png(args.output, image, overwrite=args.overwrite)
         detail = f", {clipped} clipped pixels"
+    elif suffix == ".npy":
+        io.write_float_image(args.output, image, overwrite=args.overwrite)
     else:
         io.write_image(args.output, image, overwrite=args.overwrite)
-        detail = ""
-    print(f"wrote {args.output} ({image.shape[1]}x{image.shape[0]}{detail})")
+    size = "x".join(str(n) for n in image.shape[1::-1]) if image.ndim == 3 else str(image.shape)
+    print(f"wrote {args.output} ({size}{detail})")
     if args.float_output:
         io.write_float_image(args.float_output, image, overwrite=args.overwrite)
         print(f"wrote {args.float_output}")
@@ -83,27 +222,29 @@ def _scene_without_kd(scene):
     return eqx.tree_at(lambda s: s.material.kd, scene, None, is_leaf=lambda x: x is None)
 
 
-def _add_fitting_commands(sub) -> None:
+def _add_fitting_commands(sub, parents) -> None:
     p = sub.add_parser(
-        "demo",
+        "demo", parents=parents,
         help="render a built-in scene, perturb it, fit it back; write images, a plot and a report",
         description="The main job: render the built-in scene, perturb its parameters, recover "
-        "them with Levenberg-Marquardt, and write target/initial/fitted PNGs, a convergence plot "
-        "and a JSON report.",
+        "them with Levenberg-Marquardt, and write figure.png (target, initial, fitted, "
+        "residual), the raw target/initial/fitted PNGs, a convergence plot and a JSON report.",
+        epilog=EXIT_CODES,
     )
     p.add_argument("--output", "-o", type=Path, default=Path("difflight-demo"),
                    help="output folder (./difflight-demo)")
-    p.add_argument("--size", type=int, default=96, help="image height in pixels (96)")
+    p.add_argument("--size", type=int, default=96, help="image height in pixels, >= 8 (96)")
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbation (0)")
     p.add_argument("--overwrite", action="store_true", help="replace existing output files")
     p.set_defaults(func=_demo)
 
     f = sub.add_parser(
-        "fit",
+        "fit", parents=parents,
         help="fit a scene file's free parameters to target images",
         description="Fit the parameters listed under `free` in a scene file (JSON/TOML; optional "
         "[constraints] {min, max}) to one or more target images, each with its G-buffer. Writes "
         "the fitted scene file, the fitted image(s) and report.json to the output folder.",
+        epilog=EXIT_CODES,
     )
     f.add_argument("scene", type=Path, help="scene file (.json or .toml): the initial guess")
     f.add_argument("--observation", nargs=2, action="append", metavar=("GBUFFER", "TARGET"),
@@ -119,12 +260,14 @@ def _add_fitting_commands(sub) -> None:
                    "target's alpha apply anyway")
     f.add_argument("--free", action="append", default=None, metavar="PATH",
                    help="parameter to fit, e.g. material.kd or lights[0].position (repeat); "
-                   "replaces the file's free list")
+                   "replaces the file's free list (and drops its constraints on the others)")
     f.add_argument("--solver", choices=["lm", "gn", "dogleg", "bfgs", "adam"], default="lm",
                    help="solver (lm: Levenberg-Marquardt)")
     f.add_argument("--max-steps", type=int, default=256, help="most solver steps (256)")
-    f.add_argument("--rtol", type=float, default=None, help="relative tolerance")
-    f.add_argument("--atol", type=float, default=None, help="absolute tolerance")
+    f.add_argument("--rtol", type=float, default=None,
+                   help="relative tolerance (default 1e-5 in float32, 1e-8 with --float64)")
+    f.add_argument("--atol", type=float, default=None,
+                   help="absolute tolerance (default 1e-5 in float32, 1e-8 with --float64)")
     f.add_argument("--float64", action="store_true", help="solve in float64")
     f.add_argument("--quiet", action="store_true", help="no per-step progress display")
     f.add_argument("--output", "-o", type=Path, default=Path("difflight-fit"),
@@ -134,56 +277,102 @@ def _add_fitting_commands(sub) -> None:
 
 
 def _fit(args) -> int:
-    try:
-        from fitting._fitcli import run_fit
-    except ImportError as err:  # pragma: no cover - fitting is part of the same distribution
-        raise ValueError(f"the fitting package is not available ({err})") from err
+    from fitting._fitcli import run_fit
+
+    if args.max_steps < 1:
+        raise BadInput(f"--max-steps: must be >= 1, got {args.max_steps}")
+    for flag, value in (("--rtol", args.rtol), ("--atol", args.atol)):
+        if value is not None and not (value >= 0 and value < float("inf")):
+            raise BadInput(f"{flag}: must be a finite number >= 0, got {value}")
+    scene, spec = _read_scene(args.scene, free=True if args.free is None else args.free)
     return run_fit(args.scene, args.observation, output=args.output, lights=args.lights,
                    masks=args.mask, free=args.free, solver=args.solver,
                    max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
-                   float64=args.float64, progress=not args.quiet, overwrite=args.overwrite)
+                   float64=args.float64, progress=not args.quiet, overwrite=args.overwrite,
+                   scene=scene, spec=spec)
 
 
 def _demo(args) -> int:
-    try:
-        from fitting._demo import run_demo
-    except ImportError:  # the fitting issue has not landed the demo yet: render only
-        return _demo_render_only(args)
+    from fitting._demo import run_demo
+
+    if args.size < 8:
+        raise BadInput(f"--size: must be >= 8 (pixels of image height), got {args.size}")
     return run_demo(output=args.output, size=args.size, seed=args.seed, overwrite=args.overwrite)
 
 
-def _demo_render_only(args) -> int:
-    import difflight as dl
-    from difflight import io
-
-    args.output.mkdir(parents=True, exist_ok=True)
-    h = args.size
-    image = dl.shade(dl.scenes.demo_scene(), dl.scenes.sphere_on_plane(h, h * 4 // 3))
-    out = args.output / "target.png"
-    io.write_png(out, image, overwrite=args.overwrite)
-    print(f"wrote {out} (fitting not available yet: render only)")
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``difflight`` command (no heavy imports)."""
+    from . import __version__
+    from ._cache import ENV_VAR
+
     parser = argparse.ArgumentParser(
         prog="difflight",
-        description="Differentiable real-time lighting: forward shading and parameter fitting.",
+        description="Differentiable real-time lighting: forward shading and parameter fitting. "
+        "`difflight COMMAND --help` documents each command.",
+        epilog=f"compiled programs are cached in {_cache_location()} (move it with --cache-dir "
+        f"or {ENV_VAR}=DIR; turn it off with --no-cache or {ENV_VAR}=off); {EXIT_CODES}",
     )
+    parser.add_argument("--version", action="version", version=f"difflight {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    _add_render(sub)
-    _add_fitting_commands(sub)
+    parents = [_cache_parent()]
+    _add_render(sub, parents)
+    _add_fitting_commands(sub, parents)
     return parser
 
 
+def _setup_cache(args) -> None:
+    """Turn JAX's persistent compilation cache on (default) or off for this process."""
+    if args.no_cache:
+        import jax
+
+        jax.config.update("jax_enable_compilation_cache", False)
+        return
+    from ._cache import enable_compilation_cache
+
+    enable_compilation_cache(args.cache_dir)
+
+
+def _show_warning(prefix: str):
+    """A ``warnings.showwarning`` that prints one line: ``difflight CMD: warning: ...``."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message).strip().replace("\n", " ")
+        if "persistent compilation cache" in text:
+            text += f" (recompiled; delete {_cache_location()} to clear the cache)"
+        print(f"{prefix}: warning: {text}", file=sys.stderr if file is None else file)
+    return show
+
+
+def _error_text(err: BaseException) -> str | None:
+    """The one-line message of an error that is bad input or a resource limit, else None."""
+    if isinstance(err, (ValueError, TypeError, OSError)):
+        return str(err)
+    if isinstance(err, MemoryError):
+        return f"out of memory ({err}); try a smaller image"
+    if type(err).__name__ in ("XlaRuntimeError", "JaxRuntimeError") and (
+            "RESOURCE_EXHAUSTED" in str(err)):
+        return "out of memory in XLA; try a smaller image"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``difflight`` command; returns the exit status (see :data:`EXIT_CODES`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, TypeError, OSError) as err:
-        print(f"difflight {args.command}: error: {err}", file=sys.stderr)
-        return 2
+    prefix = f"difflight {args.command}"
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning(prefix)
+        try:
+            _setup_cache(args)
+            return int(args.func(args) or 0)
+        except KeyboardInterrupt:
+            print(f"{prefix}: interrupted", file=sys.stderr)
+            return 130
+        except Exception as err:  # noqa: BLE001 - translated below or re-raised
+            text = _error_text(err)
+            if text is None:
+                raise
+            print(f"{prefix}: error: {text}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -12,9 +12,10 @@ Levenberg-Marquardt in float32 from the rendered target:
 The light intensities stay fixed: with ``kd`` and ``ks`` free they could only be recovered up to
 their products (the fit would say so, see ``fitting.fit``'s identifiability warnings).
 
-Outputs in the folder: ``target.png``, ``initial.png``, ``fitted.png`` (sRGB), ``convergence.png``
-(loss against step and against seconds) and ``report.json``; a table of true, initial and
-recovered values is printed.
+Outputs in the folder: ``figure.png`` (target, initial and fitted images side by side with the
+residual and its colour bar, labelled), the raw images ``target.png``, ``initial.png``,
+``fitted.png`` (sRGB, one pixel per pixel), ``convergence.png`` (loss against step and against
+seconds) and ``report.json``; a table of true, initial and recovered values is printed.
 """
 
 from __future__ import annotations
@@ -31,13 +32,16 @@ import numpy as np
 
 import difflight as dl
 from difflight import io
+from difflight._cache import compiling_line
 
 from . import report as _report
 from ._solve import fit
 
-__all__ = ["run_demo", "demo_problem", "DEMO_FREE", "OUTPUTS"]
+__all__ = ["run_demo", "demo_problem", "DEMO_FREE", "OUTPUTS", "FIGURE_TITLES"]
 
-OUTPUTS = ("target.png", "initial.png", "fitted.png", "convergence.png", "report.json")
+OUTPUTS = ("figure.png", "target.png", "initial.png", "fitted.png", "convergence.png",
+           "report.json")
+FIGURE_TITLES = ("target", "initial (20-30 % off)", "fitted", "residual: fitted - target")
 
 
 def DEMO_FREE(s):  # noqa: N802 - a constant-like selector
@@ -87,12 +91,51 @@ def demo_problem(size: int = 96, seed: int = 0, dtype=jnp.float32):
     return truth, start, gbuffer, DEMO_FREE
 
 
-def _plot(path: Path, history, *, overwrite: bool) -> None:
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (imported only when a plot is made)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save(fig, path: Path, *, overwrite: bool, dpi: int = 110) -> None:
+    with io.atomic_write(path, overwrite=overwrite) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    _pyplot().close(fig)
+
+
+def _figure(path: Path, images, mask, *, overwrite: bool) -> None:
+    """One labelled figure: target, initial, fitted (sRGB) and the residual with a colour bar.
+
+    The residual is the RGB mean of ``fitted - target`` in linear radiance inside the mask
+    (grey outside), on a symmetric scale set by its largest value.
+    """
+    plt = _pyplot()
+    target, initial, fitted = (np.asarray(x, np.float64) for x in images)
+    residual = np.where(np.asarray(mask), (fitted - target).mean(-1), np.nan)
+    lim = float(np.nanmax(np.abs(residual))) if np.any(np.isfinite(residual)) else 0.0
+    lim = lim if lim > 0 else 1e-12
+    h, w = target.shape[:2]
+    fig, axes = plt.subplots(1, 4, figsize=(13, 2.7 * h / w + 1.0), constrained_layout=True)
+    for ax, img, title in zip(axes, (target, initial, fitted), FIGURE_TITLES, strict=False):
+        ax.imshow(io.srgb_encode(np.clip(img, 0.0, 1.0)), interpolation="nearest")
+        ax.set_title(title)
+    cmap = plt.get_cmap("RdBu_r").copy()
+    cmap.set_bad("0.8")
+    im = axes[3].imshow(residual, cmap=cmap, vmin=-lim, vmax=lim, interpolation="nearest")
+    axes[3].set_title(FIGURE_TITLES[3])
+    fig.colorbar(im, ax=axes[3], label="linear radiance (RGB mean)")
+    for ax in axes:
+        ax.set_xlabel("x [pixels]")
+    axes[0].set_ylabel("y [pixels]")
+    _save(fig, path, overwrite=overwrite)
+
+
+def _plot(path: Path, history, *, overwrite: bool) -> None:
+    plt = _pyplot()
     loss = np.maximum(history.loss, np.finfo(np.float64).tiny)
     steps = np.arange(1, loss.size + 1)
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4), constrained_layout=True)
@@ -106,9 +149,7 @@ def _plot(path: Path, history, *, overwrite: bool) -> None:
     b.set_title("loss against time")
     for ax in (a, b):
         ax.grid(True, which="both", alpha=0.3)
-    with io.atomic_write(path, overwrite=overwrite) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
+    _save(fig, path, overwrite=overwrite)
 
 
 def run_demo(output="difflight-demo", size: int = 96, seed: int = 0,
@@ -121,18 +162,22 @@ def run_demo(output="difflight-demo", size: int = 96, seed: int = 0,
             f"{existing[0]}: exists; pass --overwrite to replace the demo's outputs in {out}")
     t_start = time.perf_counter()
     truth, start, gbuffer, free = demo_problem(size, seed)
-    target = dl.shade(truth, gbuffer)
-    initial_image = dl.shade(start, gbuffer)
     h, w = gbuffer.shape
     print(f"difflight demo: {w}x{h} sphere on a plane, point + directional + spot light, "
           f"Blinn-Phong; fitting {len(DEMO_FREE(truth))} fields from 20-30 % off (float32, "
           "Levenberg-Marquardt)")
+    print(compiling_line(), flush=True)
+    # The built-in G-buffer is finite, so nonfinite="mask" changes no value; unlike the
+    # default it compiles without a host callback, which JAX's persistent cache can store.
+    target = dl.shade(truth, gbuffer, nonfinite="mask")
+    initial_image = dl.shade(start, gbuffer, nonfinite="mask")
     result = fit(start, (gbuffer, target), free, solver="lm", progress=True)
-    fitted_image = dl.shade(result.scene, gbuffer)
+    fitted_image = dl.shade(result.scene, gbuffer, nonfinite="mask")
     out.mkdir(parents=True, exist_ok=True)
-    for name, image in (("target.png", target), ("initial.png", initial_image),
-                        ("fitted.png", fitted_image)):
+    images = (target, initial_image, fitted_image)
+    for name, image in zip(("target.png", "initial.png", "fitted.png"), images, strict=True):
         io.write_png(out / name, np.asarray(image), overwrite=overwrite)
+    _figure(out / "figure.png", images, gbuffer.mask, overwrite=overwrite)
     _plot(out / "convergence.png", result.history, overwrite=overwrite)
     data = result.to_json(truth)
     data["demo"] = {"width": w, "height": h, "seed": seed, "dtype": "float32",

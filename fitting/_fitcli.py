@@ -21,6 +21,7 @@ import numpy as np
 
 import difflight as dl
 from difflight import io
+from difflight._cache import compiling_line
 
 from . import report as _report
 from ._params import from_bounds
@@ -58,16 +59,32 @@ def _parse_lights(text: str | None, count: int):
 
 def run_fit(scene_path, observations, *, output, lights=None, masks=None, free=None,
             solver: str = "lm", max_steps: int = 256, rtol=None, atol=None,
-            float64: bool = False, progress: bool = True, overwrite: bool = False) -> int:
-    """The ``difflight fit`` command (see the module docstring); returns 0 when converged."""
+            float64: bool = False, progress: bool = True, overwrite: bool = False,
+            scene=None, spec=None) -> int:
+    """The ``difflight fit`` command (see the module docstring); returns 0 when converged.
+
+    ``scene`` and ``spec`` (the scene and its fit section, already read) skip reading the file
+    again; the CLI passes them with ``--free`` applied to ``spec``.
+    """
     with jax.enable_x64(bool(float64)):
         return _run(Path(scene_path), observations, output=Path(output), lights=lights,
                     masks=masks, free=free, solver=solver, max_steps=max_steps, rtol=rtol,
-                    atol=atol, progress=progress, overwrite=overwrite)
+                    atol=atol, progress=progress, overwrite=overwrite, scene=scene, spec=spec)
+
+
+def _read_target(path):
+    """``(target, alpha)`` of a target image, any reader failure as a ValueError naming it."""
+    try:
+        target, alpha = io.read_image(path, alpha=True)
+    except (IndexError, KeyError, RuntimeError) as err:  # e.g. a 0-d .npy
+        raise ValueError(f"{path}: cannot read as a target image (H, W[, C]): {err}") from err
+    if target.size == 0:
+        raise ValueError(f"{path}: target image has no pixels (shape {target.shape})")
+    return target, alpha
 
 
 def _run(scene_path, observations, *, output, lights, masks, free, solver, max_steps, rtol,
-         atol, progress, overwrite) -> int:
+         atol, progress, overwrite, scene, spec) -> int:
     if not observations:
         raise ValueError("--observation: give at least one GBUFFER TARGET pair")
     for name, extra in (("--lights", lights), ("--mask", masks)):
@@ -82,8 +99,9 @@ def _run(scene_path, observations, *, output, lights, masks, free, solver, max_s
     if existing and not overwrite:
         raise FileExistsError(f"{existing[0]}: exists; pass --overwrite to replace it")
 
-    scene = io.read_scene(scene_path)
-    spec = io.read_fit_spec(scene_path)
+    if scene is None:
+        scene = io.read_scene(scene_path)
+        spec = io.read_fit_spec(scene_path)
     paths = list(free) if free else list(spec["free"])
     if not paths:
         raise ValueError(f"{scene_path}: lists no free parameters; add free = [\"material.kd\", "
@@ -98,7 +116,7 @@ def _run(scene_path, observations, *, output, lights, masks, free, solver, max_s
     obs = []
     for i, (gb_path, target_path) in enumerate(observations):
         gbuffer = io.read_gbuffer(gb_path)
-        target, alpha = io.read_image(target_path, alpha=True)
+        target, alpha = _read_target(target_path)
         if target.shape[:-1] != gbuffer.shape:
             raise ValueError(f"{target_path}: image is {target.shape[1]}x{target.shape[0]}, "
                              f"its G-buffer {gb_path} is {gbuffer.shape[1]}x{gbuffer.shape[0]}")
@@ -119,6 +137,7 @@ def _run(scene_path, observations, *, output, lights, masks, free, solver, max_s
 
     print(f"difflight fit: {len(paths)} parameter field(s) of {scene_path} from "
           f"{len(obs)} image(s), solver {solver}")
+    print(compiling_line(), flush=True)
     result = fit(scene, obs, free_fn, solver=solver, max_steps=max_steps, rtol=rtol,
                  atol=atol, constraints=constraints, progress=progress)
     output.mkdir(parents=True, exist_ok=True)
@@ -128,7 +147,7 @@ def _run(scene_path, observations, *, output, lights, masks, free, solver, max_s
         lit = result.scene if o.lights is None else dl.Scene(
             [result.scene.lights[j] for j in o.lights], result.scene.material,
             result.scene.global_ambient, result.scene.fog, result.scene.specular)
-        image = np.asarray(dl.shade(lit, o.gbuffer, o.eye))
+        image = np.asarray(dl.shade(lit, o.gbuffer, o.eye, nonfinite="mask"))  # cacheable
         name = "fitted.png" if len(obs) == 1 else f"fitted_{i}.png"
         io.write_png(output / name, image, overwrite=overwrite)
     data = result.to_json()

@@ -21,7 +21,7 @@ import numpy as np
 if TYPE_CHECKING:  # pragma: no cover
     from ._solve import FitResult
 
-__all__ = ["rows", "table", "to_json", "parameter_errors", "max_error"]
+__all__ = ["rows", "table", "to_json", "parameter_errors", "max_error", "failure_text"]
 
 
 def _leaf_values(result: FitResult, truth) -> list[np.ndarray | None]:
@@ -103,7 +103,8 @@ def table(result: FitResult, truth=None) -> str:
     body = []
     for r in rs:
         line = [r["name"]] + ([_fmt(r["true"])] if truth is not None else [])
-        line += [_fmt(r["initial"]), _fmt(r["fitted"]), _fmt(r["stderr"])]
+        line += [_fmt(r["initial"]), _fmt(r["fitted"]),
+                 _fmt(r["stderr"]) if result.success else "-"]
         if truth is not None:
             line.append(f"{r['error']:.1e}")
         body.append(line)
@@ -113,18 +114,43 @@ def table(result: FitResult, truth=None) -> str:
         c.ljust(w) if k == 0 else c.rjust(w)
         for k, (c, w) in enumerate(zip(cells, widths, strict=True)))
     lines = [fmt_line(cols), "  ".join("-" * w for w in widths)] + [fmt_line(b) for b in body]
-    status = "converged" if result.success else f"NOT converged ({result.message})"
+    status = "converged" if result.success else "NOT converged"
     lines.append("")
     lines.append(
-        f"{result.solver}: {status} in {result.steps} steps, {result.wall_time:.3f} s "
+        f"{result.solver}: {status} after {result.steps} steps, {result.wall_time:.3f} s "
         f"(+ {result.compile_time:.2f} s compile); loss {result.loss:.3e}, RMSE "
         f"{result.rmse:.3e}, {result.n_parameters} parameters, {result.n_residuals} residuals, "
         f"condition number {result.condition_number:.2e}")
     if truth is not None and rs:
         lines.append(f"largest relative parameter error: {max(r['error'] for r in rs):.2e}")
+    if not result.success:
+        lines.append(failure_text(result))
     for w in result.warnings:
         lines.append(f"WARNING: {w}")
     return "\n".join(lines)
+
+
+_ADVICE = ("try a start closer to the answer, fewer free parameters, or Levenberg-Marquardt "
+           "(solver \"lm\")")
+
+
+def failure_text(result: FitResult) -> str:
+    """Plain words for a fit that did not converge: what happened and what to try."""
+    import optimistix as optx
+
+    code = result.result
+    if code == optx.RESULTS.nonlinear_max_steps_reached or code == optx.RESULTS.max_steps_reached:
+        what = (f"the solver used all {result.steps} allowed steps without meeting its "
+                "tolerance; allow more steps (max_steps, --max-steps), or " + _ADVICE)
+    elif code == optx.RESULTS.nonlinear_divergence:
+        what = "the solver diverged (the loss grew); " + _ADVICE
+    elif code == optx.RESULTS.nonfinite or code == optx.RESULTS.nonfinite_input:
+        what = ("NaN or Inf appeared during the solve; check the target and G-buffer for "
+                "non-finite values, or " + _ADVICE)
+    else:
+        what = (f"the solver stopped early (optimistix: {result.message.strip()}); " + _ADVICE)
+    return (f"NOT converged: {what}. The fitted values are where it stopped; standard errors "
+            "are only meaningful at a converged point and are not shown.")
 
 
 def _clean(x):

@@ -15,6 +15,9 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # `import reference` in any mode
+# The CLI turns JAX's persistent compilation cache on; tests that call it in-process must not
+# write into the user's cache folder (tests/test_startup.py tests the cache with tmp_path).
+os.environ["DIFFLIGHT_CACHE_DIR"] = "off"
 
 import reference  # noqa: E402
 
