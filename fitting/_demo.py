@@ -37,7 +37,7 @@ from difflight._cache import compiling_line
 from . import report as _report
 from ._solve import fit
 
-__all__ = ["run_demo", "demo_problem", "DEMO_FREE", "OUTPUTS", "FIGURE_TITLES"]
+__all__ = ["run_demo", "demo_problem", "DEMO_FREE", "OUTPUTS", "FIGURE_TITLES", "figure"]
 
 OUTPUTS = ("figure.png", "target.png", "initial.png", "fitted.png", "convergence.png",
            "report.json")
@@ -107,11 +107,12 @@ def _save(fig, path: Path, *, overwrite: bool, dpi: int = 110) -> None:
     _pyplot().close(fig)
 
 
-def _figure(path: Path, images, mask, *, overwrite: bool) -> None:
+def figure(images, mask):
     """One labelled figure: target, initial, fitted (sRGB) and the residual with a colour bar.
 
-    The residual is the RGB mean of ``fitted - target`` in linear radiance inside the mask
-    (grey outside), on a symmetric scale set by its largest value.
+    ``images`` are the three linear (H, W, 3) images. The residual is the RGB mean of
+    ``fitted - target`` in linear radiance inside ``mask`` (grey outside), on a symmetric
+    scale set by its largest value. Returns the matplotlib figure (Agg backend).
     """
     plt = _pyplot()
     target, initial, fitted = (np.asarray(x, np.float64) for x in images)
@@ -123,15 +124,14 @@ def _figure(path: Path, images, mask, *, overwrite: bool) -> None:
     for ax, img, title in zip(axes, (target, initial, fitted), FIGURE_TITLES, strict=False):
         ax.imshow(io.srgb_encode(np.clip(img, 0.0, 1.0)), interpolation="nearest")
         ax.set_title(title)
-    cmap = plt.get_cmap("RdBu_r").copy()
-    cmap.set_bad("0.8")
+    cmap = plt.get_cmap("RdBu_r").with_extremes(bad="0.8")
     im = axes[3].imshow(residual, cmap=cmap, vmin=-lim, vmax=lim, interpolation="nearest")
     axes[3].set_title(FIGURE_TITLES[3])
     fig.colorbar(im, ax=axes[3], label="linear radiance (RGB mean)")
     for ax in axes:
         ax.set_xlabel("x [pixels]")
     axes[0].set_ylabel("y [pixels]")
-    _save(fig, path, overwrite=overwrite)
+    return fig
 
 
 def _plot(path: Path, history, *, overwrite: bool) -> None:
@@ -177,7 +177,7 @@ def run_demo(output="difflight-demo", size: int = 96, seed: int = 0,
     images = (target, initial_image, fitted_image)
     for name, image in zip(("target.png", "initial.png", "fitted.png"), images, strict=True):
         io.write_png(out / name, np.asarray(image), overwrite=overwrite)
-    _figure(out / "figure.png", images, gbuffer.mask, overwrite=overwrite)
+    _save(figure(images, gbuffer.mask), out / "figure.png", overwrite=overwrite)
     _plot(out / "convergence.png", result.history, overwrite=overwrite)
     data = result.to_json(truth)
     data["demo"] = {"width": w, "height": h, "seed": seed, "dtype": "float32",

@@ -45,6 +45,18 @@ def _with_material(scene: dl.Scene, material: dict) -> dl.Scene:
                     scene.specular)
 
 
+def clipping(photo: np.ndarray, mask: np.ndarray) -> dict[str, int]:
+    """Pixels inside ``mask`` with a channel above 1 or below 0 (what the 8-bit file clips).
+
+    Background pixels are 0 plus noise, so about half of them go below 0; they carry no
+    information for a fit (outside the mask) and are not counted.
+    """
+    inside = mask.astype(bool)
+    return {"inside": int(inside.sum()),
+            "above": int((np.any(photo > 1.0, axis=-1) & inside).sum()),
+            "below": int((np.any(photo < 0.0, axis=-1) & inside).sum())}
+
+
 def make_samples(folder: Path, *, height: int = 96, seed: int = 0,
                  overwrite: bool = False) -> dict:
     """Write the four sample files into ``folder``; return their paths by name."""
@@ -68,11 +80,14 @@ def make_samples(folder: Path, *, height: int = 96, seed: int = 0,
             if p.exists():
                 raise FileExistsError(f"{p}: exists; pass --overwrite to replace it")
     io.write_gbuffer(paths["gbuffer.exr"], gbuffer, overwrite=overwrite)
-    clipped = io.write_png(paths["target.png"], photo, bits=8, overwrite=overwrite)
+    io.write_png(paths["target.png"], photo, bits=8, overwrite=overwrite)
+    clipped = clipping(photo, np.asarray(gbuffer.mask))
     io.write_scene(paths["scene.toml"], start, fit=FIT, overwrite=overwrite)
     io.write_scene(paths["truth.toml"], truth, overwrite=overwrite)
     print(f"wrote {paths['gbuffer.exr']} ({width}x{height} G-buffer, view space)")
-    print(f"wrote {paths['target.png']} (8-bit sRGB, {clipped} clipped pixels)")
+    print(f"wrote {paths['target.png']} (8-bit sRGB; of {clipped['inside']} pixels inside the "
+          f"mask, {clipped['above']} clipped above 1 and {clipped['below']} below 0 by the "
+          "noise)")
     print(f"wrote {paths['scene.toml']} (starting guess, free: {', '.join(FIT['free'])})")
     print(f"wrote {paths['truth.toml']} (the material that made the target)")
     return paths

@@ -609,7 +609,10 @@ def test_demo_runs_and_recovers(tmp_path, capsys):
 
     out = tmp_path / "demo"
     assert main(["demo", "--output", str(out), "--size", "24", "--seed", "1"]) == 0
-    for name in ("target.png", "initial.png", "fitted.png", "convergence.png", "report.json"):
+    from fitting._demo import OUTPUTS
+
+    assert "figure.png" in OUTPUTS
+    for name in OUTPUTS:
         assert (out / name).stat().st_size > 0
     report = json.loads((out / "report.json").read_text())
     assert report["success"] is True

@@ -10,8 +10,15 @@ from nbclient import NotebookClient
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory):
+    """One compilation-cache folder for the notebooks of this run (never the user's)."""
+    return tmp_path_factory.mktemp("nb-cache")
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_executes(path, tmp_path, monkeypatch):
+def test_notebook_executes(path, tmp_path, monkeypatch, cache_dir):
+    monkeypatch.setenv("DIFFLIGHT_CACHE_DIR", str(cache_dir))
     monkeypatch.setenv("DIFFLIGHT_NB_SIZE", "32")
     monkeypatch.setenv("DIFFLIGHT_NB_QUICK", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
