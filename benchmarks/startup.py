@@ -205,13 +205,14 @@ def _markdown(data: dict) -> str:
             tot = {k: sum(f.get(k, 0.0) for f in funcs.values()) for k in
                    ("jaxpr_trace_duration", "jaxpr_to_mlir_module_duration",
                     "backend_compile_duration")}
-            lines += [f"`{name}`: {bd['total']:.2f} s in the process after start-up; traced "
+            lines += [f"`{name}`: {bd['total']:.2f} s from `import difflight` on; traced "
                       f"{tot['jaxpr_trace_duration']:.2f} s, lowered "
                       f"{tot['jaxpr_to_mlir_module_duration']:.2f} s, compiled/loaded "
                       f"{tot['backend_compile_duration']:.2f} s.", "",
                       "| function | traces | trace [s] | lower [s] | compile/load [s] |",
                       "|---|---|---|---|---|"]
-            ranked = sorted(funcs.items(), key=lambda kv: -sum(kv[1].values()))
+            ranked = sorted(((k, f) for k, f in funcs.items() if sum(f.values()) > 0),
+                            key=lambda kv: -sum(kv[1].values()))
             for fname, f in ranked[:8]:
                 lines.append(f"| `{fname}` | {bd['traces'].get(fname, 0)} | "
                              f"{f.get('jaxpr_trace_duration', 0):.3f} | "
