@@ -18,6 +18,10 @@ unmeasured run) and, with ``--baseline PATH`` (e.g. a worktree of main: ``git wo
 /tmp/base main``), that checkout's code run the same way, interleaved with these runs so both
 see the same machine load. Code that predates ``dl.enable_compilation_cache`` has no cache.
 
+``--refits`` (alone) measures, in one process without the cache, what a second fit compiles
+again: the same problem, another target, another tolerance, a mask one pixel smaller, a second
+observation.
+
 ``--breakdown`` also runs ``difflight demo`` and ``difflight fit`` once each with a warm cache
 and JAX's monitoring events on, and reports where the seconds went per traced function:
 tracing (``jaxpr_trace_duration``), lowering to StableHLO (``jaxpr_to_mlir_module_duration``)
@@ -72,6 +76,47 @@ result = fitting.fit(guess, fitting.Observation(gbuffer, image),
 t_fit = time.perf_counter() - t
 print(json.dumps({"import": t_import, "first_shade": t_shade, "first_fit": t_fit,
                   "solve": result.wall_time, "success": bool(result.success)}))
+"""
+
+REFITS = r"""
+import collections, json, time
+from jax import monitoring
+ev, dur = collections.Counter(), collections.defaultdict(float)
+def listen(event, duration, **kw):
+    ev[event] += 1
+    dur[event] += duration
+monitoring.register_event_duration_secs_listener(listen)
+import numpy as np
+import difflight as dl
+import fitting
+gb = dl.scenes.sphere_on_plane(96, 128)
+scene = dl.Scene(
+    lights=[dl.PointLight(position=[(2, 2.5, -2), (-2, 1, 0)], ambient=0.02,
+                          diffuse=(0.9, 0.8, 0.7), specular=1.0, attenuation=(1, 0.05, 0.02))],
+    material=dl.Material(ka=0.3, kd=(0.7, 0.45, 0.3), ks=0.5, shininess=24.0),
+    global_ambient=0.05, specular="blinn")
+img = dl.shade(scene, gb)
+guess = dl.Scene(scene.lights, dl.Material(0.3, (0.5, 0.5, 0.5), 0.3, 10.0), 0.05)
+free = lambda s: (s.material.kd, s.material.ks, s.material.shininess)
+smaller = np.asarray(gb.mask).copy()
+smaller[tuple(np.argwhere(smaller)[0])] = False
+cases = [("first fit", [fitting.Observation(gb, img)], {}),
+         ("same problem again", [fitting.Observation(gb, img)], {}),
+         ("other target, same mask", [fitting.Observation(gb, 0.9 * img)], {}),
+         ("other rtol", [fitting.Observation(gb, img)], {"rtol": 1e-4}),
+         ("mask one pixel smaller", [fitting.Observation(gb, img, mask=smaller)], {}),
+         ("two observations", [fitting.Observation(gb, img),
+                               fitting.Observation(gb, img, mask=smaller)], {})]
+rows = []
+for name, obs, kw in cases:
+    ev.clear(); dur.clear()
+    t = time.perf_counter()
+    r = fitting.fit(guess, obs, free, **kw)
+    rows.append({"case": name, "wall": time.perf_counter() - t, "solve": r.wall_time,
+                 "traces": ev["/jax/core/compile/jaxpr_trace_duration"],
+                 "xla_compiles": ev["/jax/core/compile/backend_compile_duration"],
+                 "xla_seconds": dur["/jax/core/compile/backend_compile_duration"]})
+print(json.dumps(rows))
 """
 
 BREAKDOWN = r"""
@@ -168,6 +213,9 @@ def _breakdown(repo: Path, samples: Path, work: Path) -> dict:
     return out
 
 
+_PHASES = ("jaxpr_trace_duration", "jaxpr_to_mlir_module_duration", "backend_compile_duration")
+
+
 def _median(xs) -> float:
     return float(statistics.median(xs)) if xs else float("nan")
 
@@ -202,23 +250,32 @@ def _markdown(data: dict) -> str:
                   "load; *traces*: how often the function was traced.", ""]
         for name, bd in data["breakdown"].items():
             funcs = bd["functions"]
-            tot = {k: sum(f.get(k, 0.0) for f in funcs.values()) for k in
-                   ("jaxpr_trace_duration", "jaxpr_to_mlir_module_duration",
-                    "backend_compile_duration")}
+            tot = {k: sum(f.get(k, 0.0) for f in funcs.values()) for k in _PHASES}
             lines += [f"`{name}`: {bd['total']:.2f} s from `import difflight` on; traced "
                       f"{tot['jaxpr_trace_duration']:.2f} s, lowered "
                       f"{tot['jaxpr_to_mlir_module_duration']:.2f} s, compiled/loaded "
                       f"{tot['backend_compile_duration']:.2f} s.", "",
                       "| function | traces | trace [s] | lower [s] | compile/load [s] |",
                       "|---|---|---|---|---|"]
-            ranked = sorted(((k, f) for k, f in funcs.items() if sum(f.values()) > 0),
-                            key=lambda kv: -sum(kv[1].values()))
+            ranked = sorted(((k, f) for k, f in funcs.items() if k != "?"),
+                            key=lambda kv: -sum(kv[1].get(p, 0.0) for p in _PHASES))
             for fname, f in ranked[:8]:
                 lines.append(f"| `{fname}` | {bd['traces'].get(fname, 0)} | "
                              f"{f.get('jaxpr_trace_duration', 0):.3f} | "
                              f"{f.get('jaxpr_to_mlir_module_duration', 0):.3f} | "
                              f"{f.get('backend_compile_duration', 0):.3f} |")
             lines.append("")
+    if "refits" in data:
+        lines += ["## What a second fit in the same process compiles again", "",
+                  "The README snippet's fit (96 x 128, kd, ks, shininess), then variations of "
+                  "it in the same process, no persistent cache (`--refits`): wall seconds of "
+                  "the call, the solve alone, traces and XLA compilations.", "",
+                  "| fit | wall [s] | solve [s] | traces | XLA compiles (s) |",
+                  "|---|---|---|---|---|"]
+        for r in data["refits"]:
+            lines.append(f"| {r['case']} | {r['wall']:.2f} | {r['solve']:.2f} | {r['traces']} | "
+                         f"{r['xla_compiles']} ({r['xla_seconds']:.2f}) |")
+        lines.append("")
     return "\n".join(lines) + "\n"
 
 
@@ -230,7 +287,22 @@ def main(argv=None) -> int:
     parser.add_argument("--breakdown", action="store_true",
                         help="also trace/lower/compile seconds per function (warm demo, fit)")
     parser.add_argument("--output", type=Path, default=RESULTS, help="results folder")
+    parser.add_argument("--refits", action="store_true",
+                        help="only measure what a second fit in one process compiles again "
+                        "(no cache), added to the folder's startup.json")
+    parser.add_argument("--markdown-only", action="store_true",
+                        help="only rewrite startup.md from the folder's startup.json")
     args = parser.parse_args(argv)
+    if args.refits:
+        data = json.loads((args.output / "startup.json").read_text())
+        with tempfile.TemporaryDirectory(prefix="difflight-startup-") as tmp:
+            _, stdout = _run(["-c", REFITS], ROOT, "off", Path(tmp))
+        data["refits"] = json.loads(stdout.strip().splitlines()[-1])
+        (args.output / "startup.json").write_text(json.dumps(data, indent=2) + "\n")
+    if args.markdown_only or args.refits:
+        data = json.loads((args.output / "startup.json").read_text())
+        (args.output / "startup.md").write_text(_markdown(data))
+        return 0
     import jax
 
     variants = {}

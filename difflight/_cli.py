@@ -284,7 +284,10 @@ def _fit(args) -> int:
     for flag, value in (("--rtol", args.rtol), ("--atol", args.atol)):
         if value is not None and not (value >= 0 and value < float("inf")):
             raise BadInput(f"{flag}: must be a finite number >= 0, got {value}")
-    scene, spec = _read_scene(args.scene, free=True if args.free is None else args.free)
+    import jax
+
+    with jax.enable_x64(bool(args.float64)):  # the scene's leaves in the solve's precision
+        scene, spec = _read_scene(args.scene, free=True if args.free is None else args.free)
     return run_fit(args.scene, args.observation, output=args.output, lights=args.lights,
                    masks=args.mask, free=args.free, solver=args.solver,
                    max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,

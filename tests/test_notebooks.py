@@ -19,6 +19,7 @@ def cache_dir(tmp_path_factory):
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_executes(path, tmp_path, monkeypatch, cache_dir):
     monkeypatch.setenv("DIFFLIGHT_CACHE_DIR", str(cache_dir))
+    monkeypatch.setenv("PYTHONPATH", str(NOTEBOOKS[0].parent.parent))  # this checkout's code
     monkeypatch.setenv("DIFFLIGHT_NB_SIZE", "32")
     monkeypatch.setenv("DIFFLIGHT_NB_QUICK", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
