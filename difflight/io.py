@@ -47,6 +47,7 @@ Layers
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +90,7 @@ __all__ = [
     "read_exr_channels",
     "write_exr_channels",
     "read_gbuffer",
+    "GBufferWarning",
     "write_gbuffer",
     "ImageFileError",
     "GBufferFileError",
@@ -311,22 +313,41 @@ _FOLDER_FILES = {
     "albedo": (".exr", ".tif", ".tiff", ".npy", ".png", ".jpg", ".jpeg"),
     "mask": (".png", ".exr", ".tif", ".tiff", ".npy"),
 }
-_ALPHA_FULL = 0.999  # Combined.A at or above this is a fully covered pixel
+_ALPHA_FULL = 0.999  # coverage at or above this is a fully covered pixel
+# Where a render says how much of a pixel a surface covers, in the order looked for: a
+# one-channel Mask or Alpha pass (a File Output node's inputs), the view layer's Combined.A,
+# the File Output node's Image.A.
+_COVERAGE = (("Mask", None), ("Alpha", None), ("Combined", "A"), ("Image", "A"))
+_DEPTH_PASS = "Depth"  # the view layer's Depth.Z, a File Output node's Depth.V
+_NO_SURFACE_DEPTH = 1e9  # Blender writes depth 1e10 where a ray hits nothing (film background)
+_UNIT = 1e-6  # normals this close to unit length are float rounding, kept as stored
+_STRICT_TOL, _RENDER_TOL = 0.1, 0.01  # the default normal_tol, strict and not
+_SHOWN_PIXELS = 8  # pixel coordinates named in an error
 
 
-def read_gbuffer(path, *, layer: str | None = None, normal_tol: float | None = 0.1) -> GBuffer:
+class GBufferWarning(UserWarning):
+    """:func:`read_gbuffer` dropped pixels from the mask (their passes disagree)."""
+
+
+def read_gbuffer(path, *, layer: str | None = None, normal_tol: float | None | str = "auto",
+                 strict: bool | None = None) -> GBuffer:
     """Read a G-buffer from a ``.npz``, a Blender-style multi-channel ``.exr`` or a folder.
 
     Formats (chosen from the path):
 
     * ``.npz`` with arrays ``normal``, ``position`` (..., 3) and optional ``albedo`` (..., 3),
       ``mask`` (...) (booleans or numbers, non-zero = surface).
-    * ``.exr``: channels named like Blender's multilayer EXR, ``<layer>.<pass>.<channel>``:
-      ``Normal.X/Y/Z``, ``Position.X/Y/Z``, optional ``DiffCol.R/G/B`` (Blender 5:
-      ``Diffuse Color.R/G/B``) as the albedo, and the mask from a one-channel ``Mask`` pass
-      (non-zero = surface) or else from ``Combined.A`` (fully covered pixels,
-      ``A >= 0.999``). The layer prefix (e.g. ``ViewLayer``) may be empty, as in files from
-      the compositor's File Output node; with several layers pass ``layer=``.
+    * ``.exr``: a render, with channels named like Blender's multilayer EXR,
+      ``<layer>.<pass>.<channel>``: ``Normal.X/Y/Z``, ``Position.X/Y/Z``, optional
+      ``DiffCol.R/G/B`` (Blender 5: ``Diffuse Color.R/G/B``) as the albedo. The layer prefix
+      (e.g. ``ViewLayer``) may be empty, as in files from the compositor's File Output node;
+      with several layers pass ``layer=``. The mask holds the pixels a surface covers fully
+      (coverage ``>= 0.999``), the coverage taken from a one-channel ``Mask`` or ``Alpha`` pass,
+      else ``Combined.A`` (view layer) or ``Image.A`` (File Output node); and never a pixel
+      with no surface: a zero normal, or a ``Depth`` that is infinite or ``>= 1e9`` (Blender's
+      1e10 for the film background), so an opaque film (alpha 1 everywhere) or a file with no
+      coverage at all still masks the background out. Where every pixel is a surface and the
+      file has no coverage, the mask is ``None``.
     * a folder with ``normal.{exr,tif,npy,png}``, ``position.{exr,tif,npy}`` and optional
       ``albedo.{exr,tif,npy,png,jpg}``, ``mask.{png,exr,tif,npy}``. A PNG normal map stores
       ``(n + 1) / 2`` per channel (read linearly, no sRGB); a PNG/JPEG albedo is sRGB-decoded;
@@ -334,30 +355,64 @@ def read_gbuffer(path, *, layer: str | None = None, normal_tol: float | None = 0
 
     Space: difflight shades in ONE space (view space by default). Blender's Normal and Position
     passes are in WORLD space; move them with ``dl.Camera(view_matrix).transform(gbuffer)`` (and
-    the scene's lights with ``camera.transform(scene)``), or pass ``eye=camera.eye`` to shade.
+    the scene's lights with ``camera.transform(scene)``), or use :func:`read_blender`.
+
+    Mixed pixels: a renderer averages the Normal (and Diffuse Color) pass over a pixel's samples
+    but keeps one sample of Position and Depth, so a pixel at a silhouette, whose samples hit
+    two surfaces or a surface and the background, has a normal shorter than 1 and a position
+    that belongs to one of them. Inside the mask, a normal whose length is off 1 by more than
+    ``normal_tol`` marks such a pixel:
+
+    * ``strict=False`` (the default for ``.exr``, a render): those pixels leave the mask, with
+      their count in a :class:`GBufferWarning`, and the other normals in the mask are
+      renormalised (those within 1e-6 of unit length are kept as stored);
+    * ``strict=True`` (the default for ``.npz`` and folders, difflight's own arrays, where such
+      a normal is a bug): they are an error naming the pixels.
+
+    ``normal_tol="auto"`` is 0.01 when not strict (it catches a pixel that a surface covers to
+    99 %, whose normal averages in the background's zero normal) and 0.1 when strict; ``None``
+    skips the check (nothing dropped, nothing renormalised). Exact zero normals in a ``.npz``
+    or folder mask are allowed holes.
 
     Validation: every problem found is listed in one :class:`GBufferFileError`: a missing
     channel, a shape mismatch, an empty image, complex or non-numeric data, NaN/Inf inside the
-    mask or in a float mask itself, normals whose length differs from 1 by more than
-    ``normal_tol`` inside the mask (count and worst length; exact zero normals are allowed
-    holes; ``None`` skips the check), negative albedo and an empty mask.
+    mask or in a float mask itself, off-length normals (strict mode), negative albedo and an
+    empty mask.
 
     Arrays follow the module's precision policy: float32, or float64 where a ``.npz`` or
     ``.npy`` file stores float64.
     """
     path = Path(path)
+    render = path.suffix.lower() in _EXR_EXT and not path.is_dir()
+    strict = (not render) if strict is None else strict
+    if not isinstance(strict, bool):
+        raise TypeError(f"read_gbuffer.strict: expected True, False or None, got {strict!r}")
+    tol = _normal_tol(normal_tol, strict)
     if path.is_dir():
         arrays, where = _load_folder(path), f"{path}/"
     elif path.suffix.lower() == ".npz":
         arrays, where = _load_npz(path), str(path)
-    elif path.suffix.lower() in _EXR_EXT:
+    elif render:
         arrays, where = _load_exr(path, layer), str(path)
     elif not path.exists():
         raise GBufferFileError(f"{path}: no such file or folder")
     else:
         raise GBufferFileError(
             f"{path}: unsupported G-buffer type {path.suffix!r} (.npz, .exr or a folder)")
-    return _validated_gbuffer(arrays, where, normal_tol)
+    return _validated_gbuffer(arrays, where, tol, strict)
+
+
+def _normal_tol(normal_tol, strict: bool) -> float | None:
+    """The tolerance ``normal_tol`` stands for; ValueError naming it if it is not one."""
+    if isinstance(normal_tol, str) and normal_tol == "auto":
+        return _STRICT_TOL if strict else _RENDER_TOL
+    if normal_tol is None:
+        return None
+    if isinstance(normal_tol, bool) or not isinstance(normal_tol, (int, float, np.floating)) \
+            or not 0 <= normal_tol < np.inf:
+        raise ValueError(f"read_gbuffer.normal_tol: expected 'auto', None or a finite number "
+                         f">= 0, got {normal_tol!r}")
+    return float(normal_tol)
 
 
 def _load_npz(path: Path) -> dict:
@@ -376,7 +431,9 @@ def _load_npz(path: Path) -> dict:
     return arrays
 
 
-def _load_exr(path: Path, layer: str | None) -> dict:
+def _exr_passes(path: Path, layer: str | None) -> tuple[dict, str]:
+    """The passes ``{pass: {channel: (H, W)}}`` of one layer of a multilayer EXR, and a label
+    for messages; a file with several layers needs ``layer``."""
     try:
         chans = read_exr_channels(path)
     except ImageFileError as e:
@@ -395,8 +452,11 @@ def _load_exr(path: Path, layer: str | None) -> dict:
         layer = candidates[0] if candidates else ""
     elif layer not in passes:
         raise GBufferFileError(f"{path}: no layer {layer!r}; the file has {sorted(passes)}")
-    found = passes.get(layer, {})
-    label = f"layer {layer!r}" if layer else "the file"
+    return passes.get(layer, {}), (f"layer {layer!r}" if layer else "the file")
+
+
+def _load_exr(path: Path, layer: str | None) -> dict:
+    found, label = _exr_passes(path, layer)
     arrays: dict = {"_problems": []}
     for key, (names, chan_ids) in _BLENDER_PASSES.items():
         name = next((n for n in names if n in found), None)
@@ -411,15 +471,49 @@ def _load_exr(path: Path, layer: str | None) -> dict:
             arrays["_problems"].append(f"pass {name} lacks channel(s) {missing}")
             continue
         arrays[key] = np.stack([found[name][c] for c in chan_ids], axis=-1)
-    if "Mask" in found:
-        if len(found["Mask"]) != 1:
-            arrays["_problems"].append(
-                f"pass Mask must have one channel, got {sorted(found['Mask'])}")
-        else:
-            arrays["mask"] = next(iter(found["Mask"].values()))  # non-zero = surface
-    elif "A" in found.get("Combined", {}):
-        arrays["mask"] = found["Combined"]["A"] >= _ALPHA_FULL
+    coverage = _coverage(found, arrays["_problems"])
+    if "normal" in arrays:
+        surface = _has_surface(arrays["normal"], found)
+        if coverage is None and surface.all():
+            return arrays  # no coverage, nothing but surface: no mask
+        full = True if coverage is None else coverage >= _ALPHA_FULL
+        if coverage is None or coverage.shape == surface.shape:
+            arrays["mask"] = full & surface
     return arrays
+
+
+def _coverage(found: dict, problems: list) -> np.ndarray | None:
+    """The render's coverage (H, W) (see :data:`_COVERAGE`), or None; a NaN/Inf in it is a
+    problem (a pixel whose coverage is unknown is neither in nor out)."""
+    for pass_name, chan in _COVERAGE:
+        chans = found.get(pass_name, {})
+        if chan is None and chans:
+            if len(chans) != 1:
+                problems.append(f"pass {pass_name} must have one channel, got {sorted(chans)}")
+                return None
+            values = next(iter(chans.values()))
+        elif chan is not None and chan in chans:
+            values = chans[chan]
+        else:
+            continue
+        bad = int(np.count_nonzero(~np.isfinite(values)))
+        if bad:
+            problems.append(f"'mask' has {bad} NaN/Inf value(s) (pass {pass_name})")
+        return values
+    return None
+
+
+def _has_surface(normal: np.ndarray, found: dict) -> np.ndarray:
+    """Pixels where a ray hit something: a non-zero normal and, where the file has a depth
+    pass, a finite depth below Blender's background value."""
+    surface = np.any(normal != 0, axis=-1)
+    depth_chans = found.get(_DEPTH_PASS, {})
+    if len(depth_chans) == 1:
+        depth = next(iter(depth_chans.values()))
+        if depth.shape == surface.shape:
+            with np.errstate(invalid="ignore"):
+                surface &= np.isfinite(depth) & (np.abs(depth) < _NO_SURFACE_DEPTH)
+    return surface
 
 
 def _load_folder(path: Path) -> dict:
@@ -457,7 +551,8 @@ def _load_folder(path: Path) -> dict:
     return arrays
 
 
-def _validated_gbuffer(arrays: dict, where: str, normal_tol: float | None) -> GBuffer:
+def _validated_gbuffer(arrays: dict, where: str, normal_tol: float | None,
+                       strict: bool = True) -> GBuffer:
     problems = list(arrays.pop("_problems", []))  # the loader reports missing arrays
     first = "normal" if "normal" in arrays else "position"
     shape = arrays[first].shape if first in arrays else None
@@ -499,15 +594,8 @@ def _validated_gbuffer(arrays: dict, where: str, normal_tol: float | None) -> GB
                 problems.append(f"'{name}' has {int(bad.sum())} pixel(s) with NaN or Inf inside "
                                 "the mask")
         if "normal" in ok and normal_tol is not None:
-            with np.errstate(invalid="ignore", over="ignore"):
-                length = np.linalg.norm(ok["normal"].astype(np.float64), axis=-1)
-            off = inside & np.isfinite(length) & (length != 0) & (np.abs(length - 1) > normal_tol)
-            if off.any():
-                worst = length[off][np.argmax(np.abs(length[off] - 1))]
-                problems.append(
-                    f"'normal' has {int(off.sum())} pixel(s) inside the mask whose length is "
-                    f"off 1 by more than {normal_tol} (worst {worst:.4g}); fix the pass, mask "
-                    "those pixels, or pass normal_tol=None")
+            ok["normal"], mask = _checked_normals(ok["normal"], mask, inside, normal_tol,
+                                                  strict, where, problems)
         if "albedo" in ok:
             neg = np.any(ok["albedo"] < 0, axis=-1) & inside
             if neg.any():
@@ -516,6 +604,76 @@ def _validated_gbuffer(arrays: dict, where: str, normal_tol: float | None) -> GB
         raise GBufferFileError(f"{where}: invalid G-buffer: " + "; ".join(problems))
     return GBuffer(normal=ok["normal"], position=ok["position"], albedo=ok.get("albedo"),
                    mask=mask)
+
+
+def _checked_normals(normal, mask, inside, tol: float, strict: bool, where: str,
+                     problems: list):
+    """The normal-length check of :func:`read_gbuffer`: strict, off-length normals inside the
+    mask are a problem; otherwise they leave the mask (with a warning) and the rest of the mask
+    is renormalised. Returns ``(normal, mask)``."""
+    off = _off_length(normal, inside, tol)
+    if strict:
+        if off is not None:
+            problems.append(_off_length_problem(normal, off, tol))
+        return normal, mask
+    if off is not None:
+        mask = inside & ~off
+        _warn_dropped(where, normal, off, tol)
+        if not mask.any():
+            problems.append(f"'mask' is empty once the {int(off.sum())} mixed pixel(s) are "
+                            "dropped; pass normal_tol=None to keep them")
+    return _renormalised(normal, inside if mask is None else mask), mask
+
+
+def _lengths(normal: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.linalg.norm(normal.astype(np.float64), axis=-1)
+
+
+def _off_length(normal: np.ndarray, inside: np.ndarray, tol: float) -> np.ndarray | None:
+    """Pixels inside the mask whose non-zero, finite normal is off unit length by more than
+    ``tol`` (mixed samples), or None if there is none."""
+    length = _lengths(normal)
+    off = inside & np.isfinite(length) & (length != 0) & (np.abs(length - 1) > tol)
+    return off if off.any() else None
+
+
+def _pixel_list(off: np.ndarray) -> str:
+    """The first few (row, column) indices of ``off``, for a message."""
+    idx = [tuple(int(i) for i in ij) for ij in np.argwhere(off)]
+    shown = ", ".join(str(ij) for ij in idx[:_SHOWN_PIXELS])
+    return shown + (f" and {len(idx) - _SHOWN_PIXELS} more" if len(idx) > _SHOWN_PIXELS else "")
+
+
+def _off_length_problem(normal: np.ndarray, off: np.ndarray, tol: float) -> str:
+    length = _lengths(normal)
+    worst = length[off][np.argmax(np.abs(length[off] - 1))]
+    return (f"'normal' has {int(off.sum())} pixel(s) inside the mask whose length is off 1 by "
+            f"more than {tol} (worst {worst:.4g}) at (row, column) {_pixel_list(off)}: mixed "
+            "samples at silhouettes (render with a 0.01 px pixel filter) or a broken pass; "
+            "pass strict=False to drop them from the mask, or normal_tol=None to keep them")
+
+
+def _warn_dropped(where: str, normal: np.ndarray, off: np.ndarray, tol: float) -> None:
+    length = _lengths(normal)[off]
+    warnings.warn(
+        f"{where}: dropped {int(off.sum())} pixel(s) from the mask whose passes disagree "
+        f"(normal length off 1 by more than {tol}, from {length.min():.4g} to "
+        f"{length.max():.4g}: samples of several surfaces, or of a surface and the background, "
+        f"averaged in one pixel) at (row, column) {_pixel_list(off)}; a 0.01 px pixel filter "
+        "avoids most of them; strict=True makes this an error", GBufferWarning, stacklevel=5)
+
+
+def _renormalised(normal: np.ndarray, where: np.ndarray) -> np.ndarray:
+    """``normal`` with the vectors at ``where`` scaled to unit length, except zero ones and
+    those already within :data:`_UNIT` of it (float rounding: kept bit for bit)."""
+    length = _lengths(normal)
+    fix = where & np.isfinite(length) & (length != 0) & (np.abs(length - 1) > _UNIT)
+    if not fix.any():
+        return normal
+    out = normal.copy()
+    out[fix] = (normal[fix] / length[fix][:, None]).astype(normal.dtype)
+    return out
 
 
 def write_gbuffer(path, gbuffer: GBuffer, *, layer: str = "ViewLayer",
