@@ -46,12 +46,15 @@ Layers
 
 from __future__ import annotations
 
+import json
 import re
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
+from ._camera import Camera
 from ._files import (
     _EXR_EXT,
     _NPY_EXT,
@@ -68,6 +71,7 @@ from ._files import (
     srgb_encode,
 )
 from ._gbuffer import GBuffer
+from ._scene import Scene
 from ._scenefile import (
     SceneFileError,
     parameter_getter,
@@ -90,6 +94,8 @@ __all__ = [
     "read_exr_channels",
     "write_exr_channels",
     "read_gbuffer",
+    "read_blender",
+    "BlenderExport",
     "GBufferWarning",
     "write_gbuffer",
     "ImageFileError",
@@ -674,6 +680,77 @@ def _renormalised(normal: np.ndarray, where: np.ndarray) -> np.ndarray:
     out = normal.copy()
     out[fix] = (normal[fix] / length[fix][:, None]).astype(normal.dtype)
     return out
+
+
+class BlenderExport(NamedTuple):
+    """What :func:`read_blender` returns: everything in VIEW space, ready for ``fitting.fit``.
+
+    ``gbuffer``: the :class:`GBuffer` (normals, positions, albedo, mask); ``target``: the
+    rendered Combined pass (H, W, 3), linear; ``scene``: the lights and material of
+    ``scene.json``; ``camera``: the :class:`~difflight.Camera` that moved them;
+    ``intrinsics``: the camera's lens, sensor, fit, shift and resolution (``camera.json``; see
+    :func:`difflight.blender.camera_matrix`); ``info``: ``blender.json`` (what the export read,
+    and its warnings).
+    """
+
+    gbuffer: GBuffer
+    target: np.ndarray
+    scene: Scene
+    camera: Camera
+    intrinsics: dict
+    info: dict
+
+
+def read_blender(folder, *, layer: str | None = None, normal_tol: float | None | str = "auto",
+                 strict: bool | None = None) -> BlenderExport:
+    """Read the folder written by ``scripts/blender_export.py`` (run inside Blender).
+
+    ``render.exr`` is read with :func:`read_gbuffer` (``layer``, ``normal_tol`` and ``strict``
+    as there) and its Combined RGB (a File Output node's Image) is the target; ``camera.json``
+    gives the view matrix, ``scene.json`` the difflight scene (world space in the file), and
+    both the G-buffer and the scene are moved to view space. The G-buffer keeps the Diffuse
+    Color pass as its albedo only where the scene's ``kd`` is ``"albedo"`` (the meshes' colours
+    differ); otherwise ``kd`` is their shared colour and the albedo is dropped. In view space
+    ``shade``'s default eye at the origin is right::
+
+        b = dl.io.read_blender("OUT/")
+        result = fitting.fit(b.scene, (b.gbuffer, b.target), free=lambda s: s.lights[0].diffuse)
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"read_blender: {folder}: no such folder (write it with "
+                                "scripts/blender_export.py)")
+    missing = [n for n in ("render.exr", "camera.json", "scene.json")
+               if not (folder / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"read_blender: {folder}: missing {', '.join(missing)} (write "
+                                "them with scripts/blender_export.py)")
+    cam_data = _read_json(folder / "camera.json")
+    try:
+        camera = Camera(np.asarray(cam_data["view_matrix"], np.float64))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{folder / 'camera.json'}: view_matrix: {e}") from e
+    exr = folder / "render.exr"
+    gbuffer = read_gbuffer(exr, layer=layer, normal_tol=normal_tol, strict=strict)
+    found, label = _exr_passes(exr, layer)
+    colour = found.get("Combined") or found.get("Image") or {}
+    if not all(c in colour for c in "RGB"):
+        raise GBufferFileError(f"{exr}: no Combined (or Image) pass with R, G, B in {label}")
+    target = np.stack([colour[c] for c in "RGB"], axis=-1)
+    scene = read_scene(folder / "scene.json")
+    if scene.material.kd is not None:  # one source of truth for K_d: the scene file's colour
+        gbuffer = GBuffer(gbuffer.normal, gbuffer.position, None, gbuffer.mask)
+    info_path = folder / "blender.json"
+    info = _read_json(info_path) if info_path.is_file() else {}
+    return BlenderExport(camera.transform(gbuffer), target, camera.transform(scene), camera,
+                         dict(cam_data.get("intrinsics", {})), info)
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable JSON file ({e})") from e
 
 
 def write_gbuffer(path, gbuffer: GBuffer, *, layer: str = "ViewLayer",
