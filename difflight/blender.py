@@ -208,6 +208,7 @@ def camera_matrix(intrinsics: dict) -> list[list[float]]:
         raise ValueError(f"camera_matrix.sensor_fit: expected AUTO, HORIZONTAL or VERTICAL, "
                          f"got {fit!r}")
     f = float(intrinsics["lens"]) / sensor * view  # in aspect-corrected pixels
-    cx = w / 2.0 + float(intrinsics.get("shift_x", 0.0)) * view / ax  # shifts: fractions of
-    cy = h / 2.0 - float(intrinsics.get("shift_y", 0.0)) * view / ay  # the fitted side
+    # a shift moves the view (right, up), so the image centre's ray moves left and down
+    cx = w / 2.0 - float(intrinsics.get("shift_x", 0.0)) * view / ax
+    cy = h / 2.0 + float(intrinsics.get("shift_y", 0.0)) * view / ay
     return [[f / ax, 0.0, cx], [0.0, f / ay, cy], [0.0, 0.0, 1.0]]

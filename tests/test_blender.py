@@ -9,13 +9,21 @@ an opaque film.
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
 import warnings
+from pathlib import Path
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import OpenEXR
 import pytest
 
-from difflight import io
+import difflight as dl
+import fitting
+from difflight import blender, io
 
 _BACKGROUND_DEPTH = 1e10  # what Blender writes where a ray hits nothing
 
@@ -210,3 +218,304 @@ def test_bad_normal_tol_is_named(tmp_path, bad):
         io.read_gbuffer(path, normal_tol=bad)
     with pytest.raises(TypeError, match=r"read_gbuffer\.strict"):
         io.read_gbuffer(path, strict="yes")
+
+
+# --------------------------------------------------------------------------------------------
+# Part 2: real Blender (Cycles on the CPU) through the bpy module, in its own Python
+# --------------------------------------------------------------------------------------------
+# DIFFLIGHT_BPY_PYTHON names a Python that can `import bpy` (.ci/bpy-tests makes one). Each
+# scene is rendered once (64 x 48 pixels, 16 samples) by a subprocess that builds it and runs
+# scripts/blender_export.py on it.
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPORT = ROOT / "scripts" / "blender_export.py"
+P, COLOUR, KD = 300.0, (1.0, 0.9, 0.7), (0.8, 0.6, 0.4)  # watts, light colour, diffuse colour
+
+_BUILD = r'''
+import json, runpy, sys
+import bpy
+
+spec = json.loads(sys.argv[sys.argv.index("--") + 1])
+bpy.ops.wm.read_factory_settings(use_empty=True)
+sc = bpy.context.scene
+sc.render.resolution_x, sc.render.resolution_y = 64, 48
+sc.render.resolution_percentage = 100
+sc.cycles.samples = 16
+
+
+def diffuse(name, colour):
+    m = bpy.data.materials.new(name)
+    m.use_nodes = True
+    nodes = m.node_tree.nodes
+    nodes.clear()
+    out = nodes.new("ShaderNodeOutputMaterial")
+    bsdf = nodes.new("ShaderNodeBsdfDiffuse")
+    bsdf.inputs["Color"].default_value = list(colour) + [1.0]
+    bsdf.inputs["Roughness"].default_value = 0.0  # Lambert
+    m.node_tree.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    return m
+
+
+for i, o in enumerate(spec["objects"]):
+    if o["kind"] == "sphere":
+        bpy.ops.mesh.primitive_uv_sphere_add(radius=o["radius"], location=o["location"],
+                                             segments=48, ring_count=24)
+        bpy.ops.object.shade_smooth()
+    else:
+        bpy.ops.mesh.primitive_plane_add(size=o["size"])
+    obj = bpy.context.active_object
+    obj.data.materials.append(diffuse(f"m{i}", o["colour"]))
+    obj.visible_shadow = False  # no occluders: difflight does not model shadows yet
+cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+sc.collection.objects.link(cam)
+sc.camera = cam
+cam.location, cam.rotation_euler = (0.0, -6.0, 4.0), (0.9, 0.0, 0.0)
+for key, value in spec.get("camera", {}).items():
+    setattr(cam.data, key, value)
+for i, spec_light in enumerate(spec["lights"]):
+    light = bpy.data.lights.new(f"L{i}", spec_light["type"])
+    light.energy, light.color = spec_light["energy"], spec_light["color"]
+    if light.type in ("POINT", "SPOT"):
+        light.shadow_soft_size = 0.0
+        if hasattr(light, "use_soft_falloff"):
+            light.use_soft_falloff = False
+    if light.type == "SPOT":
+        light.spot_size, light.spot_blend = spec_light["spot_size"], spec_light["spot_blend"]
+    if light.type == "SUN":
+        light.angle = 0.0
+    obj = bpy.data.objects.new(f"L{i}", light)
+    sc.collection.objects.link(obj)
+    obj.location, obj.rotation_euler = spec_light["location"], spec_light["rotation"]
+world = bpy.data.worlds.new("World")
+world.use_nodes = True
+world.node_tree.nodes["Background"].inputs["Strength"].default_value = 0.0
+sc.world = world
+if spec.get("file_output"):  # also write a File Output node's multilayer EXR
+    for name in ("use_pass_normal", "use_pass_position", "use_pass_diffuse_color", "use_pass_z"):
+        setattr(sc.view_layers[0], name, True)
+    tree = bpy.data.node_groups.new("Compositing", "CompositorNodeTree")
+    sc.compositing_node_group = tree
+    layers = tree.nodes.new("CompositorNodeRLayers")
+    node = tree.nodes.new("CompositorNodeOutputFile")
+    node.format.media_type = "MULTI_LAYER_IMAGE"
+    node.format.color_depth = "32"
+    node.directory, node.file_name = spec["file_output"], "gbuffer"
+    for name, kind in (("Image", "RGBA"), ("Alpha", "FLOAT"), ("Normal", "VECTOR"),
+                       ("Position", "VECTOR"), ("Diffuse Color", "RGBA"), ("Depth", "FLOAT")):
+        node.file_output_items.new(kind, name)
+        tree.links.new(layers.outputs[name], node.inputs[name])
+sys.argv = ["blender_export.py", "--"] + spec["args"]
+runpy.run_path(spec["script"], run_name="__main__")
+'''
+
+
+def _bpy_python() -> str:
+    exe = os.environ.get("DIFFLIGHT_BPY_PYTHON")
+    if not exe:
+        pytest.skip("real-Blender tests need DIFFLIGHT_BPY_PYTHON, a Python with the bpy "
+                    "module (pip install bpy in its own venv; .ci/bpy-tests does it)")
+    try:
+        probe = subprocess.run([exe, "-c", "import bpy; print(bpy.app.version_string)"],
+                               capture_output=True, text=True, timeout=120)
+    except OSError as e:
+        pytest.skip(f"DIFFLIGHT_BPY_PYTHON={exe}: cannot run it ({e})")
+    if probe.returncode != 0:
+        pytest.skip(f"DIFFLIGHT_BPY_PYTHON={exe}: cannot import bpy "
+                    f"({probe.stderr.strip().splitlines()[-1:]})")
+    return exe
+
+
+def _scene_spec(light, *, objects=None, **extra):
+    objects = objects or [{"kind": "plane", "size": 5.0, "colour": KD},
+                          {"kind": "sphere", "radius": 0.9, "location": [0.4, 0.6, 1.0],
+                           "colour": KD}]
+    return {"objects": objects, "lights": [light], **extra}
+
+
+POINT = {"type": "POINT", "energy": P, "color": COLOUR, "location": [1.5, -1.0, 3.0],
+         "rotation": [0.0, 0.0, 0.0]}
+SUN = {"type": "SUN", "energy": 3.0, "color": COLOUR, "location": [0.0, 0.0, 5.0],
+       "rotation": [0.5, 0.3, 0.0]}
+SPOT = {"type": "SPOT", "energy": P, "color": [1.0, 1.0, 1.0], "location": [0.0, 0.3, 2.5],
+        "rotation": [0.2, 0.0, 0.0], "spot_size": 1.6, "spot_blend": 0.6}
+RENDERS = {
+    "point": (_scene_spec(POINT, file_output=True), []),
+    "point_opaque": (_scene_spec(POINT), ["--opaque"]),
+    "point_wide": (_scene_spec(POINT), ["--filter-width", "1.5"]),
+    "point_wide_opaque": (_scene_spec(POINT), ["--filter-width", "1.5", "--opaque"]),
+    "sun": (_scene_spec(SUN, camera={"shift_x": 0.08, "shift_y": -0.05, "lens": 40.0,
+                                     "sensor_fit": "VERTICAL", "sensor_height": 20.0}), []),
+    "spot": (_scene_spec(SPOT, objects=[{"kind": "plane", "size": 9.0, "colour": KD}]), []),
+}
+
+
+@pytest.fixture(scope="module")
+def renders(tmp_path_factory):
+    """name -> export folder, each rendered once by real Blender."""
+    exe = _bpy_python()
+    base = tmp_path_factory.mktemp("blender")
+    (base / "build.py").write_text(_BUILD)
+    out = {}
+    for name, (spec, args) in RENDERS.items():
+        folder = base / name
+        spec = dict(spec, script=str(EXPORT), args=[str(folder)] + args)
+        if spec.get("file_output"):
+            spec["file_output"] = str(folder / "file_output")
+        done = subprocess.run([exe, str(base / "build.py"), "--", json.dumps(spec)],
+                              capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+        out[name] = folder
+    return out
+
+
+def _read(folder, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", io.GBufferWarning)
+        return io.read_blender(folder, **kw)
+
+
+def _relative_errors(b, scene=None):
+    """|shade - render| / render over the lit mask pixels."""
+    img = np.asarray(dl.shade(b.scene if scene is None else scene, b.gbuffer), np.float64)
+    lit = np.asarray(b.gbuffer.mask) & (b.target.max(-1) > 1e-3)
+    return (np.abs(img - b.target) / np.maximum(b.target, 1e-6))[lit]
+
+
+def test_bpy_export_writes_every_file(renders):
+    folder = renders["point"]
+    for name in ("render.exr", "camera.json", "scene.json", "blender.json", "preview.png"):
+        assert (folder / name).is_file(), name
+    info = json.loads((folder / "blender.json").read_text())
+    assert info["render"]["view_transform"] == "Standard" and info["warnings"] == []
+    assert (folder / "meshes.glb").read_bytes()[:4] == b"glTF"
+    assert io.read_image(folder / "preview.png").shape == (48, 64, 3)
+
+
+def test_bpy_masks_with_defaults_view_layer_and_file_output(renders):
+    """Both namings, both films, both filter widths load with the defaults; the opaque film's
+    mask is the transparent one's; the File Output node's file is the view layer's."""
+    g = {}
+    for name in ("point", "point_opaque", "point_wide", "point_wide_opaque"):
+        g[name] = _read_quietly(renders[name] / "render.exr")[0]
+    g["file output"] = _read_quietly(renders["point"] / "file_output" / "gbuffer.exr")[0]
+    for a, b in (("point", "point_opaque"), ("point_wide", "point_wide_opaque"),
+                 ("point", "file output")):
+        np.testing.assert_array_equal(np.asarray(g[a].mask), np.asarray(g[b].mask), a + b)
+        np.testing.assert_allclose(np.asarray(g[a].normal), np.asarray(g[b].normal),
+                                   atol=3e-7, err_msg=a + b)  # the compositor: 1 ulp
+    # the wide filter: the mask is the fully covered pixels whose normals agree
+    chans = io.read_exr_channels(renders["point_wide"] / "render.exr")
+    alpha = chans["ViewLayer.Combined.A"]
+    normal = np.stack([chans[f"ViewLayer.Normal.{c}"] for c in "XYZ"], -1)
+    length = np.linalg.norm(normal, axis=-1)
+    want = (alpha >= 0.999) & (np.abs(length - 1) <= 0.01)
+    np.testing.assert_array_equal(np.asarray(g["point_wide"].mask), want)
+    assert ((alpha > 0) & (alpha < 0.999)).sum() > 50  # the wide filter did blend the edges
+
+
+def _pixel_centre_hits(b):
+    """Independently of the passes: which pixel centres' rays hit the plane (|x|, |y| <= 2.5,
+    z = 0) or the sphere, from the camera's intrinsics and view matrix, and which are too close
+    to an edge to call (within 0.02 of the sphere radius, or 0.01 px of the plane's edge)."""
+    k = np.asarray(blender.camera_matrix(b.intrinsics))
+    view = np.asarray(b.camera.view_matrix, np.float64)
+    rot, eye = view[:3, :3], -view[:3, :3].T @ view[:3, 3]
+    h, w = b.target.shape[:2]
+    v, u = np.mgrid[0:h, 0:w] + 0.5
+    d_cam = np.stack([(u - k[0, 2]) / k[0, 0], -(v - k[1, 2]) / k[1, 1], -np.ones_like(u)], -1)
+    d = d_cam @ rot  # R^T d, world
+    t = -eye[2] / d[..., 2]
+    hit = eye + t[..., None] * d
+    on_plane = (t > 0) & (np.abs(hit[..., :2]).max(-1) <= 2.5)
+    du = np.abs(np.abs(hit[..., :2]).max(-1) - 2.5) * k[0, 0] / t / np.linalg.norm(d, axis=-1)
+    centre, radius = np.array([0.4, 0.6, 1.0]), 0.9
+    dn = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    along = (centre - eye) @ dn.reshape(-1, 3).T
+    closest = np.linalg.norm(eye + along.reshape(h, w)[..., None] * dn - centre, axis=-1)
+    on_sphere = closest < radius
+    unsure = (np.abs(closest - radius) < 0.02 * radius) | (du < 0.01)
+    return on_plane | on_sphere, unsure
+
+
+def test_bpy_mask_is_exactly_the_covered_pixels(renders):
+    b = _read(renders["point"])
+    want, unsure = _pixel_centre_hits(b)
+    mask = np.asarray(b.gbuffer.mask)
+    assert unsure.sum() < 40 and (~want).sum() > 200  # background in view
+    np.testing.assert_array_equal(mask[~unsure], want[~unsure])
+
+
+def test_bpy_camera_projects_positions_onto_their_pixels(renders):
+    """camera_matrix and the view matrix put each pixel's Position back on its pixel centre
+    (a camera with shift, a vertical sensor fit and another lens)."""
+    for name in ("point", "sun"):
+        b = _read(renders[name])
+        k = np.asarray(blender.camera_matrix(b.intrinsics))
+        p = np.asarray(b.gbuffer.position, np.float64)  # view space
+        uvw = np.stack([p[..., 0], -p[..., 1], -p[..., 2]], -1) @ k.T
+        uv = uvw[..., :2] / uvw[..., 2:]
+        h, w = p.shape[:2]
+        v, u = np.mgrid[0:h, 0:w] + 0.5
+        m = np.asarray(b.gbuffer.mask)
+        err = np.hypot(uv[..., 0] - u, uv[..., 1] - v)[m]
+        assert err.max() < 0.05, (name, err.max())
+
+
+def test_bpy_point_light_conversion(renders):
+    """Point light of P W, radius 0: difflight diffuse = P / (4 pi^2), attenuation 1/d^2."""
+    b = _read(renders["point"])
+    light = b.scene.lights[0]
+    np.testing.assert_allclose(np.asarray(light.diffuse)[0], np.array(COLOUR) * P /
+                               (4 * np.pi**2), rtol=1e-6)
+    rel = _relative_errors(b)
+    assert rel.size > 1500
+    assert np.median(rel) < 2e-5 and np.quantile(rel, 0.99) < 1e-3, (np.median(rel), rel.max())
+
+
+def test_bpy_sun_conversion(renders):
+    """Sun of strength S: a directional light of S / pi, along the sun's local -Z."""
+    b = _read(renders["sun"])
+    rel = _relative_errors(b)
+    assert rel.size > 1500
+    assert np.median(rel) < 2e-5 and np.quantile(rel, 0.99) < 1e-3, (np.median(rel), rel.max())
+
+
+def test_bpy_spot_conversion(renders):
+    """Spot light: the point light's intensity on the axis; Cycles' cone is the smoothstep of
+    difflight/blender.py (checked pixel by pixel), which the power-law falloff approximates to
+    SPOT_FALLOFF_ERROR."""
+    b = _read(renders["spot"])
+    spot = b.scene.lights[0]
+    point = dl.PointLight(spot.position, 0.0, spot.diffuse, spot.specular, spot.attenuation)
+    as_point = np.asarray(dl.shade(dl.Scene([point], b.scene.material, specular=None),
+                                   b.gbuffer), np.float64)[..., 0]
+    m = np.asarray(b.gbuffer.mask) & (as_point > 1e-3)
+    ratio = b.target[..., 0][m] / as_point[m]
+    v = np.asarray(b.gbuffer.position, np.float64)[m] - np.asarray(spot.position)[0]
+    axis = np.asarray(spot.direction, np.float64)[0]
+    cos_a = v @ axis / np.linalg.norm(v, axis=-1) / np.linalg.norm(axis)
+    raw = b.info["lights"][0]
+    model = np.array([blender.cycles_spot_factor(c, raw["spot_size"], raw["spot_blend"])
+                      for c in cos_a])
+    band = (model > 0) & (model < 1)
+    assert band.sum() > 300 and (model == 1).sum() > 50 and (model == 0).sum() > 50
+    err = np.abs(model - ratio)
+    assert np.quantile(err, 0.99) < 5e-4 and np.median(err) < 1e-4, (np.median(err), err.max())
+    # difflight's own cone (power law): exact inside and outside, within the fit's bound across
+    img = np.asarray(dl.shade(b.scene, b.gbuffer), np.float64)[..., 0][m]
+    gap = np.abs(img - b.target[..., 0][m]) / as_point[m]
+    assert np.median(gap[~band]) < 1e-4
+    assert gap[band].max() <= blender.SPOT_FALLOFF_ERROR + 0.01
+
+
+def test_bpy_fit_recovers_intensity_and_colour(renders):
+    """Fit the light's intensity (colour known), then the diffuse colour (light known): both
+    match the values set in Blender to 1e-4."""
+    b = _read(renders["point"])
+    want_i = np.array(COLOUR) * P / (4 * np.pi**2)
+    start = eqx.tree_at(lambda s: s.lights[0].diffuse, b.scene, b.scene.lights[0].diffuse * 0.6)
+    r = fitting.fit(start, (b.gbuffer, b.target), free=lambda s: s.lights[0].diffuse)
+    np.testing.assert_allclose(np.asarray(r.scene.lights[0].diffuse)[0], want_i, rtol=1e-4)
+    start = eqx.tree_at(lambda s: s.material.kd, b.scene, jnp.asarray([0.5, 0.5, 0.5]))
+    r = fitting.fit(start, (b.gbuffer, b.target), free=lambda s: s.material.kd)
+    np.testing.assert_allclose(np.asarray(r.scene.material.kd), KD, rtol=1e-4)
