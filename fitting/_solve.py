@@ -26,6 +26,7 @@ import optimistix as optx
 
 import difflight as dl
 
+from . import report
 from ._params import _Cone, _Direction, _Elementwise, _FogRange, select_free
 from ._problem import Problem, make_problem
 
@@ -587,15 +588,11 @@ class FitResult:
 
     def report(self, truth: dl.Scene | None = None) -> str:
         """A printed table: see :func:`fitting.report.table`."""
-        from .report import table
-
-        return table(self, truth)
+        return report.table(self, truth)
 
     def to_json(self, truth: dl.Scene | None = None) -> dict:
         """A JSON-serialisable dict: see :func:`fitting.report.to_json`."""
-        from .report import to_json
-
-        return to_json(self, truth)
+        return report.to_json(self, truth)
 
 
 def _solver_name(solver, obj) -> str:

@@ -13,13 +13,14 @@ as unit vectors (a fitted direction is unit length; the true one need not be).
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Any
 
 import jax.tree_util as jtu
 import numpy as np
 
-if TYPE_CHECKING:  # pragma: no cover
-    from ._solve import FitResult
+# A fitting.FitResult (or anything with its attributes). This module stands below _solve,
+# which imports it; it imports nothing of the fitting package.
+FitResult = Any
 
 __all__ = ["rows", "table", "to_json", "parameter_errors", "max_error", "failure_text"]
 
