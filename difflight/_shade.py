@@ -704,6 +704,9 @@ def shade(
         check_scene(scene)
         if eye is not None:
             check_rules([Rule("finite", "shade.eye", eye)])
+        # Checked on the host, concrete values need no check in the program: a program
+        # without a host callback is also one JAX's persistent compilation cache keeps.
+        validate = not all(is_concrete(x) for x in jax.tree.leaves((scene, eye)))
     try:
         return _shade(scene, gbuffer, eye, eye_weak, nonfinite, validate)
     except eqx.EquinoxRuntimeError as err:
