@@ -140,7 +140,9 @@ def failure_text(result: FitResult) -> str:
     import optimistix as optx
 
     code = result.result
-    if code == optx.RESULTS.nonlinear_max_steps_reached or code == optx.RESULTS.max_steps_reached:
+    if getattr(result, "stalled", None):
+        what = f"the solve stalled: {result.stalled}"
+    elif code == optx.RESULTS.nonlinear_max_steps_reached or code == optx.RESULTS.max_steps_reached:
         what = (f"the solver used all {result.steps} allowed steps without meeting its "
                 "tolerance; allow more steps (max_steps, --max-steps), or " + _ADVICE)
     elif code == optx.RESULTS.nonlinear_divergence:

@@ -337,7 +337,7 @@ def test_degenerate_problems_leave_the_others_identical(x64, reference):
     assert result.worst == 4
     # the per-problem view is a FitResult whose report works
     assert isinstance(result[0], fitting.FitResult) and result[0].success
-    assert "converged in" in result[0].report()
+    assert "converged after" in result[0].report()
     assert "NOT converged" in result[4].report()
     json.dumps(result.to_json())
 
