@@ -226,6 +226,7 @@ def _assert_matches(summary: dict, fits, which=None):
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_batch_sharded_over_four_devices_equals_separate_fits(jobs, reference):
     jobs["wait"]("devices")
     info = json.loads((jobs["out"] / "devices.json").read_text())
@@ -254,6 +255,7 @@ def test_batch_sharded_over_four_devices_equals_separate_fits(jobs, reference):
     assert not re.search(r"\ball-to-all\(", text)
 
 
+@pytest.mark.slow
 def test_batch_over_two_processes_equals_separate_fits(jobs, reference):
     """The multi-host path (jax.distributed, global arrays that no process holds whole) on one
     machine: two processes of two CPU devices each, gloo collectives."""
@@ -269,6 +271,7 @@ def test_batch_over_two_processes_equals_separate_fits(jobs, reference):
     assert infos[0]["summary"] == infos[1]["summary"]  # every process gets every result
 
 
+@pytest.mark.slow
 def test_benchmark_quick(jobs):
     jobs["wait"]("bench")
     results = json.loads((jobs["out"] / "bench" / "batch.json").read_text())
@@ -339,6 +342,7 @@ def test_degenerate_problems_leave_the_others_identical(x64, reference):
     json.dumps(result.to_json())
 
 
+@pytest.mark.slow
 def test_nonfinite_iterate_is_reset_and_flagged(x64, reference):
     """Gradient descent on an overflowing loss steps to inf, then NaN. That lane is reset to its
     start and flagged ``nonfinite``, and the other lane is bit for bit what it is next to a

@@ -12,11 +12,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import difflight as dl
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "shading.py"
 
 
+@pytest.mark.slow
 def test_shading_benchmark_quick(tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path)],

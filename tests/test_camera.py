@@ -71,6 +71,7 @@ def test_forgetting_the_camera_matrix_changes_the_image():
     assert float(jnp.max(jnp.abs(right - wrong))) > 1e-2
 
 
+@pytest.mark.slow
 def test_transform_is_differentiable_through_the_view_matrix():
     scene, gb = _world_scene(), _world_gbuffer()
 

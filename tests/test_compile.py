@@ -46,6 +46,7 @@ def test_compiler_options_is_a_fresh_dict_accepted_by_jit():
     jax.jit(lambda x: jnp.exp(x), compiler_options=dl.compiler_options())(jnp.ones(4))
 
 
+@pytest.mark.slow
 def test_options_change_speed_not_results():
     if not dl.compiler_options():
         pytest.skip("this XLA does not know the preferred options")

@@ -76,6 +76,7 @@ def _fit_from_perturbed(truth, free, seed=0, **kw):
 
 
 @pytest.mark.parametrize("solver", ["lm", "bfgs"])
+@pytest.mark.slow
 def test_new_tolerance_reuses_the_compiled_solve(x64, solver, caplog):
     """rtol/atol are traced: refitting at another tolerance compiles nothing new."""
     truth = dl.scenes.demo_scene()
@@ -97,6 +98,7 @@ def test_new_tolerance_reuses_the_compiled_solve(x64, solver, caplog):
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_recover_material(x64):
     truth = dl.scenes.demo_scene()
     free = lambda s: (s.material.ka, s.material.kd, s.material.ks, s.material.shininess)
@@ -106,6 +108,7 @@ def test_recover_material(x64):
     assert result.warnings == ()
 
 
+@pytest.mark.slow
 def test_recover_light_positions_and_intensities(x64):
     truth = dl.scenes.demo_scene()
     free = lambda s: (s.lights[0].position, s.lights[0].diffuse, s.lights[0].specular,
@@ -115,6 +118,7 @@ def test_recover_light_positions_and_intensities(x64):
     assert_recovered(result, truth, free)
 
 
+@pytest.mark.slow
 def test_recover_spot_angles_and_falloff(x64):
     truth = dl.scenes.demo_scene()
     free = lambda s: (s.lights[2].inner_angle, s.lights[2].outer_angle, s.lights[2].falloff,
@@ -124,6 +128,7 @@ def test_recover_spot_angles_and_falloff(x64):
     assert_recovered(result, truth, free)
 
 
+@pytest.mark.slow
 def test_recover_attenuation(x64):
     truth = dl.scenes.demo_scene()
     free = lambda s: (s.lights[0].attenuation, s.lights[2].attenuation)
@@ -132,6 +137,7 @@ def test_recover_attenuation(x64):
     assert_recovered(result, truth, free)
 
 
+@pytest.mark.slow
 def test_recover_fog(x64):
     truth = dl.scenes.demo_scene(fog=True)
     free = lambda s: (s.fog.color, s.fog.near, s.fog.far)
@@ -140,6 +146,7 @@ def test_recover_fog(x64):
     assert_recovered(result, truth, free)
 
 
+@pytest.mark.slow
 def test_recover_everything_from_three_lighting_conditions(x64):
     """Three images of one view, each lit by one light module; every field that the data
     determine is free. The diffuse/specular intensities of light 0 stay fixed: they set the
@@ -178,6 +185,7 @@ def _free_for_uncertainty(s):
             s.lights[2].inner_angle, s.lights[2].outer_angle, s.lights[2].falloff)
 
 
+@pytest.mark.slow
 def test_standard_errors_cover_the_truth_under_noise(x64):
     """Over 12 noisy targets, |fitted - true| <= 3 standard errors for >= 95 % of the
     parameters (Gaussian theory: 99.7 %), and <= 1 standard error for 45-90 % (theory: 68 %):
@@ -229,6 +237,7 @@ def _natural_fd_jacobian(scene, free, gb, target, h=1e-6):
     return np.stack(cols, axis=1), resid(flat)
 
 
+@pytest.mark.slow
 def test_standard_errors_match_finite_differences(x64):
     """sigma^2 (J^T J)^-1 in natural parameters from an independent finite-difference
     Jacobian, including the spot cone (a coupled reparameterisation: the delta method)."""
@@ -277,6 +286,7 @@ def test_kd_and_light_diffuse_are_reported_not_identifiable(x64):
                                np.asarray(truth.material.kd * truth.lights[0].diffuse), rtol=1e-8)
 
 
+@pytest.mark.slow
 def test_ambient_split_is_reported_as_a_sum(x64):
     """Global ambient and a directional light's ambient (no attenuation) add up: only the sum
     is seen."""
@@ -477,6 +487,7 @@ def test_residual_masks_weights_and_light_subsets(x64):
     np.testing.assert_allclose(r[mask], want, rtol=1e-12, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_dense_jacobian_rule_matches_plain_differentiation(x64):
     demo = dl.scenes.demo_scene()
     truth = dl.Scene([demo.lights[2]], demo.material, demo.global_ambient)  # the spot light
@@ -509,6 +520,7 @@ def test_dense_jacobian_rule_matches_plain_differentiation(x64):
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_step_loop_matches_optx_least_squares(x64):
     """Our per-step loop gives exactly what optimistix's own while_loop gives (the problem is
     test_recover_material's, whose compiled step is reused)."""
@@ -542,6 +554,7 @@ def test_other_solvers_recover_the_material(x64, solver):
     assert_recovered(result, truth, free, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_adam_and_solver_objects(x64):
     truth = _one_light_scene()
     free = _free_for_solvers
@@ -604,6 +617,7 @@ def test_report_and_json(x64):
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_demo_runs_and_recovers(tmp_path, capsys):
     from difflight._cli import main
 
@@ -630,6 +644,7 @@ def test_demo_runs_and_recovers(tmp_path, capsys):
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_fit_command_recovers_a_scene_file(tmp_path, capsys):
     """Scene file + G-buffer file + float target in, fitted scene file out (float64 solve)."""
     from difflight import io

@@ -300,6 +300,7 @@ def test_case01_grazing_light(dtype, n_dot_l):
 
 
 @pytest.mark.parametrize("specular", ["blinn", "phong"])
+@pytest.mark.slow
 def test_case02_back_facing_light(dtype, specular):
     # N = (0, 0, 1) at p1 = (4, 0, 0) (V1 = (-1, 0, 0)) and p2 = (0, 0, -4) (V2 = (0, 0, 1)).
     # Directional light L = (0.6, 0, -0.8): N.L = -0.8 at both. The naive specular factors are
@@ -365,6 +366,7 @@ def test_case03_zero_normal_and_sample_at_eye(dtype):
                                             "eye": True})])
 
 
+@pytest.mark.slow
 def test_case03_zero_light_vectors(dtype):
     # A traced zero vector where a light is normalised (the constructors reject a concrete one;
     # inside a fit it can still happen): directional direction 0 -> L = 0 -> N.L = 0, no direct
@@ -390,6 +392,7 @@ def test_case03_zero_light_vectors(dtype):
 
 
 @pytest.mark.parametrize("distance", [0.0, 1e-12, 1e-15], ids=["0", "1e-12", "1e-15"])
+@pytest.mark.slow
 def test_case04_light_at_surface_point(dtype, distance):
     # Point light at 0 with Att = 1/(2 + d + d^2); spot light at 0, axis (0, 0, -1), inner 0.1,
     # outer 0.5, falloff 2, Att = 1/(4 + d^2). The sample is p = d (sin 0.3, 0, -cos 0.3),
@@ -472,6 +475,7 @@ def _half_angle_sample(n_dot_h):
 
 
 @pytest.mark.parametrize("shininess", [0.0, 0.5, 1e4])
+@pytest.mark.slow
 def test_case06_extreme_shininess(dtype, shininess):
     # Directional light d = (-3, 0, -4): L = (3, 0, 4)/5; N = (0, 0, 1), N.L = 0.8; eye at 0.
     # A: p = (-3, 0, 4): V = (3, 0, -4)/5 (same norm as d, so L_z + V_z = 0 exactly):
@@ -519,6 +523,7 @@ def test_case06_extreme_shininess(dtype, shininess):
 
 
 @pytest.mark.parametrize("model", ["blinn", "phong"])
+@pytest.mark.slow
 def test_case06_specular_cosine_rounding_above_one(dtype, model):
     # Unit vectors in floating point can make a cosine 1 + ulp; x^ns then overflows for huge ns
     # (1.000001^1e9 = e^1000). The cosine is clamped to [0, 1] (gradient 0 at the tie): N = (0, 0,
@@ -553,6 +558,7 @@ SPOT_CONFIGS = {
 
 
 @pytest.mark.parametrize("config", list(SPOT_CONFIGS))
+@pytest.mark.slow
 def test_case07_spot_cone(dtype, config):
     # Spot light at 0, axis (0, 0, -1); samples p = r (sin a, 0, -cos a) (exact on the axis: a = 0
     # gives (0, 0, -r) and a = pi is replaced by (0, 0, +r), r a power of two); cos(alpha) = -p_z/r.
@@ -679,6 +685,7 @@ ATTENUATIONS = {
 
 
 @pytest.mark.parametrize("coefficients", list(ATTENUATIONS))
+@pytest.mark.slow
 def test_case08_attenuation_extremes(dtype, coefficients):
     # Point light at 0; samples at d = 0.5, 2, 8 along (0.6, 0, -0.8), (0, 0.6, -0.8),
     # (-0.8, 0, -0.6); N = normalize(L + (0.2, 0.1, 0)); eye (0.5, -0.5, 0.5); Blinn ns = 8.
@@ -745,6 +752,7 @@ def _fog_case(near, far, distances):
     return case, s, s * local + (1 - s) * FOG
 
 
+@pytest.mark.slow
 def test_case09_fog_at_near_and_far(dtype):
     # near 4, far 8; |v| = 2, 4 (= near), 6, 8 (= far), 10:
     #   S = (8 - |v|)/4 clipped = 1, 1, 0.5, 0, 0;  I = S local + (1 - S) fog.
@@ -763,6 +771,7 @@ def test_case09_fog_at_near_and_far(dtype):
     check_case(case, expected, [Probe(weights=[1, 0, 1, 0, 1]), at_ends])
 
 
+@pytest.mark.slow
 def test_case09_fog_near_close_to_far(dtype):
     # near 4, far 4 + 1e-9; |v| = 3.5, 4 (= near), 4 + 5e-10, 4.5.
     # float64: a ramp 1e-9 wide: S = 1, 1, (far - |v|)/(far - near) ~ 0.5, 0 (slope ~1e9).
@@ -797,6 +806,7 @@ def test_case09_fog_near_close_to_far(dtype):
         check_case(case, expected, [Probe(weights=[1, 0, 0, 1], step=h), on_step])
 
 
+@pytest.mark.slow
 def test_case09_fog_term_narrow_ramps(dtype):
     # fog_factor alone, near 0, far w, samples at |v| = w/2, 2w, 4.
     # w below sqrt(tiny) (1e-20 in float32, 1e-160 in float64): a step at far, S = 1, 0, 0, and
@@ -828,6 +838,7 @@ def test_case09_fog_term_narrow_ramps(dtype):
 
 @pytest.mark.parametrize("intensity", [1e6, 1e-30], ids=["I=1e6", "I=1e-30"])
 @pytest.mark.parametrize("distance", [1e6, 1e-6], ids=["d=1e6", "d=1e-6"])
+@pytest.mark.slow
 def test_case10_extreme_distances_and_intensities(dtype, distance, intensity):
     # Sample at 0, N = (0, 0, 1), eye (0.5, 0, 2); point light at d (0.6, 0, 0.8): N.L = 0.8.
     # No ambient, emissive or global ambient, so the output is proportional to the intensity:
@@ -864,6 +875,7 @@ def test_case10_extreme_distances_and_intensities(dtype, distance, intensity):
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_case11_non_unit_normals(dtype):
     # Three samples at p = (0, 0, -4) with normals 0.5 m, m, 2 m, m = normalize(0.2, 0.3, 0.93):
     # shade normalises, so all three equal the unit-normal result. The light vectors are not unit
@@ -950,6 +962,7 @@ BAD = {"nan": np.nan, "inf": np.inf, "-inf": -np.inf}
 
 @pytest.mark.parametrize("bad", list(BAD))
 @pytest.mark.parametrize("buffer", ["normal", "position", "albedo"])
+@pytest.mark.slow
 def test_case12_nonfinite_raises_naming_buffer_and_count(dtype, buffer, bad):
     scene, _, dirty, mask = _nonfinite_case(buffer, BAD[bad])
     # outside jit: ValueError with the buffer and the count inside the mask (2: sample 2 is
@@ -977,6 +990,7 @@ def _nonfinite_grads(scene, bufs, mask, mode):
 
 @pytest.mark.parametrize("fog", [False, True], ids=["no_fog", "fog"])
 @pytest.mark.parametrize("buffer", ["normal", "position", "albedo"])
+@pytest.mark.slow
 def test_case12_nonfinite_mask_mode(dtype, buffer, fog):
     # nonfinite="mask": the bad samples 1 and 3 are treated as masked: 0, or the fog colour.
     # Sample 0 is untouched: N.L = 1, V = (0, 0, 1), H = normalize((0, 0, 2)) = N, N.H = 1:

@@ -127,6 +127,7 @@ def _relative_errors(params, truth):
 # ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_block_jacobian_and_global_blocks_match_dense_jacobian(float64):
     """The K comb JVPs give exactly each pixel's block (and zeros elsewhere), and the
     probe-based global couplings C, B, J_g^T r and J_g dg match a dense jax.jacfwd."""
@@ -204,6 +205,7 @@ def test_extreme_eigenvalues_match_numpy(float64):
 # ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_maps_recovered_to_1e_5_in_float64(float64):
     prob = _problem()
     sigma_ref, lit_ref = _ref_conditioning(prob)
@@ -223,6 +225,7 @@ def test_maps_recovered_to_1e_5_in_float64(float64):
     np.testing.assert_array_equal(np.asarray(res.lit_images)[clear], lit_ref[clear])
 
 
+@pytest.mark.slow
 def test_never_lit_pixels_flagged_and_smoothness_fills_them(float64):
     prob = _problem()
     unlit = _never_lit(prob)
@@ -255,6 +258,7 @@ def test_never_lit_pixels_flagged_and_smoothness_fills_them(float64):
     assert np.median(err[constrained]) < 1e-2
 
 
+@pytest.mark.slow
 def test_prior_and_tv_options(float64):
     """A prior pulls pixels without data exactly to the prior and leaves the others to their
     data; TV smoothness lowers the total cost F with every iteration (it converges slowly:
@@ -278,6 +282,7 @@ def test_prior_and_tv_options(float64):
     assert costs[0] > costs[1] > costs[2]
 
 
+@pytest.mark.slow
 def test_joint_maps_and_lights_recovered(float64):
     prob = _problem(light_offset=0.2)
     true_pos = np.asarray(prob.scene.lights[0].position)
@@ -326,6 +331,7 @@ def test_noisy_fit_no_worse_than_per_pixel_least_squares(float64):
         np.testing.assert_allclose(x_ours, opt.x, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_free_albedo_from_the_gbuffer(float64):
     """free=lambda s, g: (g.albedo, ...) fits the G-buffer's albedo instead of material.kd."""
     import difflight as dl
@@ -354,6 +360,7 @@ def test_render_images_per_light_matches_reference(float64):
     assert images.shape == (4, 32, 32, 3)
 
 
+@pytest.mark.slow
 def test_combined_image_kd_only(float64):
     """images="combined": one image with all lights; kd alone (ks, shininess known) is then a
     linear, exactly determined problem at every lit pixel, and is recovered there."""
@@ -413,6 +420,7 @@ def test_bad_input_is_rejected(float64):
         map_conditioning(None, g, free=FREE)
 
 
+@pytest.mark.slow
 def test_throw_on_max_steps(float64):
     prob = _problem()
     with pytest.raises(Exception, match="max_steps"):
@@ -428,6 +436,7 @@ def test_throw_on_max_steps(float64):
 # ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_benchmark_quick(tmp_path):
     """benchmarks/maps.py --quick runs and its numbers say what the full run claims."""
     out = subprocess.run(

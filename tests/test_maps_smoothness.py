@@ -113,6 +113,7 @@ def test_pcg_pytree_matches_dense_solve_and_scales(x64):
 # ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_l2_smoothness_fills_never_lit_pixels_in_float32_at_96(x32):
     """96 x 96 x 8 float32 is the smallest of the sizes tried (64, 80, 96, 112, 128) at which the
     smoothness used to have no effect at all (10 iterations, every CG solve NaN, params equal
@@ -154,6 +155,7 @@ def _small():
     return maps_test_problem(20, 20, 4, seed=3)
 
 
+@pytest.mark.slow
 def test_nonfinite_separable_steps_stall_not_converge(x32, fresh_jit, monkeypatch):
     """Every per-pixel step NaN (the arrow solve patched): all steps are rejected, the damping
     runs to its cap; that used to count as converged."""
@@ -174,6 +176,7 @@ def test_nonfinite_separable_steps_stall_not_converge(x32, fresh_jit, monkeypatc
                                        init="given", max_steps=100).params)
 
 
+@pytest.mark.slow
 def test_nonfinite_coupled_solve_fails_not_converges(x32, fresh_jit, monkeypatch):
     """The smoothness-coupled CG solve returning NaN (the bug's symptom, forced): the solve
     stops at once with linear_solve_failed, converged=False, and throw=True names the cause."""

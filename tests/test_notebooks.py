@@ -11,6 +11,7 @@ NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+@pytest.mark.slow
 def test_notebook_executes(path, tmp_path, monkeypatch):
     monkeypatch.setenv("DIFFLIGHT_NB_SIZE", "32")
     monkeypatch.setenv("DIFFLIGHT_NB_QUICK", "1")

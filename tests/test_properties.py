@@ -204,6 +204,7 @@ def _eye():
 
 @SETTINGS
 @given(case=scenes(tie=TIE_FOG_TO_BLINN))
+@pytest.mark.slow
 def test_values_and_gradients_are_finite(dtype, case):
     scene, gbuffer = build(*case)
     image, grads = _value_and_grads(scene, gbuffer.normal, gbuffer.position, _eye(),
@@ -217,6 +218,7 @@ def test_values_and_gradients_are_finite(dtype, case):
 
 @SETTINGS
 @given(case=scenes())
+@pytest.mark.slow
 def test_radiance_is_nonnegative(dtype, case):
     # every intensity, coefficient and the fog colour are >= 0, so every term is >= 0
     scene, gbuffer = build(*case)
@@ -259,6 +261,7 @@ def test_linear_in_light_intensities(dtype, case, other, a, b):
 
 @SETTINGS
 @given(case=scenes())
+@pytest.mark.slow
 def test_light_contributions_add(dtype, case):
     # f(A + B) = f(A) + f(B) - f(no lights): shading with lights A and B equals A plus B minus
     # the doubly counted light-independent part (emissive + global ambient, and the fog blend).
@@ -291,6 +294,7 @@ def _random_rotation(rng):
 @pytest.mark.parametrize("precision", ["float64-extreme", "float32-moderate"])
 @SETTINGS
 @given(data=st.data(), seed=st.integers(0, 2**32 - 1))
+@pytest.mark.slow
 def test_rigid_motion_changes_nothing(precision, data, seed):
     # Move scene, G-buffer and eye by x -> R x + t (dl.Camera) and shade again. Samples within
     # ``margin`` of a kink or jump (reference.kink_distance: N.L, N.H / R.V, the cone edges, the

@@ -85,6 +85,7 @@ def _tile_scans(jaxpr, samples, tile):
 
 
 @pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.slow
 def test_reverse_mode_agrees_with_forward_mode_and_finite_differences(x64, small_tiles, name):
     loss, x, samples, tile = _problem(name)
     assert samples > tile and samples % tile  # several tiles, the last one padded
@@ -110,6 +111,7 @@ def test_forward_mode_does_not_tile(x64, small_tiles):
     assert "linear_call" in {e.primitive.name for e in all_eqns(jvp_jaxpr)}
 
 
+@pytest.mark.slow
 def test_gradient_without_linear_call_is_the_same(x64, small_tiles, monkeypatch):
     loss, x, _, _ = _problem("image")
     tiled = jax.grad(loss)(x)
@@ -120,6 +122,7 @@ def test_gradient_without_linear_call_is_the_same(x64, small_tiles, monkeypatch)
     np.testing.assert_allclose(jax.grad(loss)(x), tiled, rtol=1e-11, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_vmap_of_grad_and_jacrev(x64, small_tiles):
     loss, x, _, _ = _problem("image")
     xs = x[None] * jnp.asarray([[1.0], [0.97], [1.02]])
@@ -166,6 +169,7 @@ def test_linear_uses_its_transpose_also_under_vmap():
     np.testing.assert_allclose(g(rs, xs), 2.0 * rs)
 
 
+@pytest.mark.slow
 def test_second_derivatives(x64, small_tiles, monkeypatch):
     """``jax.hessian`` differentiates the transposed call with respect to the primal point
     (JAX's own ``linear_call`` JVP rule asserts there; ``_linear`` extends it)."""
@@ -192,6 +196,7 @@ def test_second_derivatives(x64, small_tiles, monkeypatch):
     np.testing.assert_allclose(jax.hessian(loss)(p), hess, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_masked_nonfinite_samples_stay_out_of_tiled_gradients(x64, small_tiles, monkeypatch):
     """NaN / Inf samples (``nonfinite="mask"``) in several tiles: the tiled gradients are finite
     and equal those of the plain path."""
@@ -219,6 +224,7 @@ def test_masked_nonfinite_samples_stay_out_of_tiled_gradients(x64, small_tiles, 
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_tiled_gradient_of_broadcast_maps(x64, small_tiles, monkeypatch):
     """Material maps that broadcast against the sample shape (one row of ``K_a`` for every
     image row, one shininess per row): the tiles see them broadcast, and the cotangents are
@@ -252,6 +258,7 @@ def test_tiled_gradient_of_broadcast_maps(x64, small_tiles, monkeypatch):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_tile_inputs_ride_in_the_carry(small_tiles):
     """Each iteration of the reverse-mode tile scan reads its tile from the carry (sliced by
     the iteration before), not through the loop index: the scan's carry holds ``(tile, 3)``
@@ -263,6 +270,7 @@ def test_tile_inputs_ride_in_the_carry(small_tiles):
     assert (tile, 3) in shapes and (3, tile) in shapes, shapes
 
 
+@pytest.mark.slow
 def test_tile_backward_sums_over_lights_with_dots(small_tiles):
     """In the tile scan, no per-sample plane is summed over the light axis by a reduction
     (``_rows``: the sum is a dot; XLA CPU ran that reduction as a slow library call), and no

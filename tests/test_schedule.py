@@ -138,6 +138,7 @@ def test_subsample_keeps_the_fraction_of_the_masked_pixels():
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_pyramid_recovers_the_truth(x64):
     truth, start, gb, target = _problem()
     obs = fitting.Observation(gb, target)

@@ -461,6 +461,7 @@ def _close(ad, fd, scale):
 
 
 @pytest.mark.parametrize("name", list(GRAD_CASES))
+@pytest.mark.slow
 def test_grad_matches_finite_differences(x64, name):
     (scene, gbuffer), eye = _random(GRAD_CASES[name])
     loss, x, params, unravel = _loss_and_params(scene, gbuffer, eye, 99)
@@ -528,6 +529,7 @@ def _assert_finite_value_and_grads(lights, n, p, mask, shininess,
         assert not bad, (model, fog, bad)
 
 
+@pytest.mark.slow
 def test_grad_finite_at_singular_points(x64):
     """The spec's singular points: Theta == Phi (pixels 0 and 1 either side), the outer cone edge
     with falloff P < 1 (pixel 1), a zero normal (2), shininess 0 where max(R.V, 0) = 0 (3, Phong)
