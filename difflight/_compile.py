@@ -12,18 +12,27 @@ JAX accepts compile options only on the outermost ``jax.jit``. ``shade`` therefo
 itself only when it is called outside any transformation (``jit``, ``grad``, ``vmap``); a user
 who wraps ``shade`` in their own ``jax.jit`` passes ``compiler_options=compiler_options()``
 there.
+
+Whether a trace is active is asked of ``jax._src`` (JAX has no public way); where that is
+missing, or where the environment variable ``DIFFLIGHT_NO_JAX_INTERNALS=1`` was set before
+difflight was imported (:data:`FORCED_OFF`; it also switches off ``difflight/_linear.py``), every
+call counts as inside a transformation and ``top_level_jit`` is the plain ``filter_jit``.
 """
 
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["compiler_options", "top_level_jit"]
+__all__ = ["FORCED_OFF", "compiler_options", "top_level_jit"]
+
+# Read once, at import (see the module docstring); "", "0" or unset leave the internals on.
+FORCED_OFF = os.environ.get("DIFFLIGHT_NO_JAX_INTERNALS", "") not in ("", "0")
 
 _PREFERRED = {"xla_cpu_prefer_vector_width": 512}
 
@@ -52,6 +61,8 @@ def compiler_options() -> dict[str, object]:
 try:  # jax._src: JAX has no public way to ask whether a trace (jit, grad, vmap) is active
     from jax._src.core import trace_state_clean as _trace_state_clean
 except ImportError:  # then shade never uses the options (tests/test_compile.py fails loudly)
+    _trace_state_clean = None
+if FORCED_OFF:  # the same fallback, on purpose
     _trace_state_clean = None
 
 

@@ -10,7 +10,11 @@ batched, so the two stay transposes of each other under ``vmap``.
 
 The rule uses JAX internals (``jax._src``). :data:`AVAILABLE` is False when they are not as
 this module expects (another JAX version); callers then fall back to plain differentiation,
-which is correct, only slower.
+which is correct, only slower. Setting the environment variable ``DIFFLIGHT_NO_JAX_INTERNALS=1``
+before difflight is imported forces that fallback (``AVAILABLE = False``, no rule registered), as
+``difflight/_compile.py`` does for its own use of internals. CI runs the quick test tier once
+more that way (``.ci/run``): a JAX release that breaks the internals must make difflight
+slower, never wrong.
 
 JAX's JVP rule for ``linear_call`` asserts that the residuals carry no tangent, which is what
 second derivatives need (``jax.hessian`` of a loss through ``shade`` differentiates the
@@ -22,10 +26,14 @@ elsewhere JAX's own rule runs unchanged.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
 import jax
+
+# Read once, at import (see the module docstring); "", "0" or unset leave the internals on.
+FORCED_OFF = os.environ.get("DIFFLIGHT_NO_JAX_INTERNALS", "") not in ("", "0")
 
 try:  # pragma: no cover - which branch runs depends on the installed JAX
     from jax._src import core as _core
@@ -38,11 +46,11 @@ try:  # pragma: no cover - which branch runs depends on the installed JAX
     _batching.batch_jaxpr  # noqa: B018
     _JAX_JVP = _ad.primitive_jvps[_linear_call_p]
     _ad.Zero, _ad.instantiate_zeros, _core.eval_jaxpr  # noqa: B018 (checks they exist)
-    AVAILABLE = True
+    AVAILABLE = not FORCED_OFF
 except (ImportError, AttributeError):  # pragma: no cover
     AVAILABLE = False
 
-__all__ = ["AVAILABLE", "linear"]
+__all__ = ["AVAILABLE", "FORCED_OFF", "linear"]
 
 
 def linear(fun: Callable, transpose: Callable, residuals: Any, tangents: Any) -> Any:

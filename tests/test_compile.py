@@ -64,6 +64,7 @@ def test_options_change_speed_not_results():
                                    atol=1e-5 * scale)
 
 
+@pytest.mark.skipif(_compile.FORCED_OFF, reason="DIFFLIGHT_NO_JAX_INTERNALS=1 turns the query off")
 def test_under_transformation_sees_jit_grad_and_vmap():
     assert not _compile._under_transformation()
     seen = []
@@ -79,6 +80,7 @@ def test_under_transformation_sees_jit_grad_and_vmap():
     assert seen == [True, True, True]
 
 
+@pytest.mark.skipif(_compile.FORCED_OFF, reason="DIFFLIGHT_NO_JAX_INTERNALS=1 turns the query off")
 def test_top_level_jit_tunes_only_outside_transformations(monkeypatch):
     """Compiled with the options when called at the top level; inside ``jit``, ``grad`` and
     ``vmap`` the same function runs without them (JAX rejects options on a nested jit)."""
