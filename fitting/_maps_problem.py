@@ -14,7 +14,7 @@ from jaxtyping import Array, Float
 
 import difflight as dl
 
-from ._maps import render_images
+from ._maps_setup import render_images
 
 __all__ = ["MapsTestProblem", "maps_test_problem", "procedural_maps", "light_positions"]
 

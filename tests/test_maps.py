@@ -22,7 +22,7 @@ import pytest
 import reference
 import scipy.optimize
 
-from fitting import _maps, _maps_linalg
+from fitting import _maps, _maps_jacobian, _maps_linalg
 from fitting._maps import fit_maps, map_conditioning, render_images
 from fitting._maps_problem import maps_test_problem
 
@@ -134,7 +134,7 @@ def test_block_jacobian_and_global_blocks_match_dense_jacobian(float64):
     prob = maps_test_problem(6, 6, 3, light_offset=0.3, seed=1)
     problem, tm, tg = _maps._build_problem(prob.initial, prob.gbuffer, prob.targets,
                                            FREE_LIGHTS, "per_light")
-    r, jm, jp = _maps._linearize(problem, tm, tg)
+    r, jm, jp = _maps_jacobian._linearize(problem, tm, tg)
     k, h, w = tm.shape
     g = tg.shape[0]
     assert g == 9 and len(problem.probes) == 3  # one probe per coordinate, not per light
@@ -153,14 +153,14 @@ def test_block_jacobian_and_global_blocks_match_dense_jacobian(float64):
     np.testing.assert_allclose(jm_dense, expected, rtol=0, atol=1e-12)
 
     jg = dense[:, k * h * w:].reshape(rows, h, w, g)
-    blocks = _maps._global_blocks(problem, jm, jp, r)
+    blocks = _maps_jacobian._global_blocks(problem, jm, jp, r)
     np.testing.assert_allclose(blocks.c, np.einsum("krhw,rhwg->kghw", np.asarray(jm), jg),
                                rtol=1e-10, atol=1e-13)
     np.testing.assert_allclose(blocks.b, np.einsum("rhwg,rhwj->gj", jg, jg), rtol=1e-10)
     np.testing.assert_allclose(blocks.grad, np.einsum("rhwg,rhw->g", jg, np.asarray(r)),
                                rtol=1e-10, atol=1e-13)
     dg = np.random.default_rng(0).standard_normal(g)
-    np.testing.assert_allclose(_maps._global_apply(problem, jp, jnp.asarray(dg)),
+    np.testing.assert_allclose(_maps_jacobian._global_apply(problem, jp, jnp.asarray(dg)),
                                np.einsum("rhwg,g->rhw", jg, dg), rtol=1e-10, atol=1e-13)
 
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from fitting import _maps, _maps_linalg
+from fitting import _maps_linalg, _maps_smooth, _maps_step
 from fitting._maps import MapsRESULTS, fit_maps
 from fitting._maps_problem import maps_test_problem
 
@@ -159,8 +159,8 @@ def _small():
 def test_nonfinite_separable_steps_stall_not_converge(x32, fresh_jit, monkeypatch):
     """Every per-pixel step NaN (the arrow solve patched): all steps are rejected, the damping
     runs to its cap; that used to count as converged."""
-    real = _maps.arrow_apply
-    monkeypatch.setattr(_maps, "arrow_apply", lambda f, rp, rg: jax.tree_util.tree_map(
+    real = _maps_step.arrow_apply
+    monkeypatch.setattr(_maps_step, "arrow_apply", lambda f, rp, rg: jax.tree_util.tree_map(
         lambda v: v * jnp.nan, real(f, rp, rg)))
     prob = _small()
     res = fit_maps(prob.initial, prob.gbuffer, prob.targets, free=FREE, init="given",
@@ -180,8 +180,8 @@ def test_nonfinite_separable_steps_stall_not_converge(x32, fresh_jit, monkeypatc
 def test_nonfinite_coupled_solve_fails_not_converges(x32, fresh_jit, monkeypatch):
     """The smoothness-coupled CG solve returning NaN (the bug's symptom, forced): the solve
     stops at once with linear_solve_failed, converged=False, and throw=True names the cause."""
-    real = _maps.pcg
-    monkeypatch.setattr(_maps, "pcg", lambda *a, **k: real(*a, **k)._replace(
+    real = _maps_smooth.pcg
+    monkeypatch.setattr(_maps_smooth, "pcg", lambda *a, **k: real(*a, **k)._replace(
         x=jax.tree_util.tree_map(lambda v: v * jnp.nan, real(*a, **k).x)))
     prob = _small()
     kw = dict(free=FREE, smoothness=WEIGHTS, max_steps=100)
