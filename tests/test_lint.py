@@ -1,5 +1,6 @@
 """The code base passes ruff (configured in pyproject.toml)."""
 
+import ast
 import shutil
 import subprocess
 import sys
@@ -43,3 +44,122 @@ def test_no_undefined_names():
         if not _in_string(line, col - 1):
             real.append(f"{path.relative_to(ROOT)}:{row}:{col}: {hit['message']}")
     assert not real, "\n".join(real)
+
+
+# --------------------------------------------------------------------------------------------
+# no import cycles between the modules of difflight/ and fitting/
+# --------------------------------------------------------------------------------------------
+
+PACKAGES = ("difflight", "fitting")
+# Cycles that exist today and are being removed (issue 24: io <-> _scenefile by the io/PNG work,
+# _solve <-> report by the fitting work). Delete each pair once its fix is merged: then any
+# cycle fails.
+ALLOWED_CYCLES = {frozenset({"difflight.io", "difflight._scenefile"}),
+                  frozenset({"fitting._solve", "fitting.report"})}
+
+
+def _modules() -> dict[str, Path]:
+    """Dotted name -> file of every module of the two packages (``pkg`` for its __init__)."""
+    out = {}
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts.pop()
+            out[".".join(parts)] = path
+    return out
+
+
+def _known(name: str, modules) -> str | None:
+    """The longest prefix of dotted ``name`` that is one of ``modules`` (None: not ours)."""
+    parts = name.split(".")
+    for n in range(len(parts), 0, -1):
+        if ".".join(parts[:n]) in modules:
+            return ".".join(parts[:n])
+    return None
+
+
+def _imports(name: str, path: Path, modules) -> set[str]:
+    """The modules of the two packages that module ``name`` imports, at module level or inside
+    functions (every ``import`` / ``from ... import`` statement in its syntax tree; the implicit
+    import of a parent package is not an edge)."""
+    is_package = path.name == "__init__.py"
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found.update(_known(alias.name, modules) for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = name if is_package else name.rpartition(".")[0]
+                for _ in range(node.level - 1):
+                    base = base.rpartition(".")[0]
+                base = f"{base}.{node.module}" if node.module else base
+            else:
+                base = node.module
+            for alias in node.names:  # `from pkg import module` imports the module
+                found.add(_known(f"{base}.{alias.name}", modules) or _known(base, modules))
+    found.discard(None)
+    found.discard(name)
+    return found
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the modules it imports, over difflight/ and fitting/."""
+    modules = _modules()
+    return {name: _imports(name, path, modules) for name, path in modules.items()}
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[frozenset[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = set()
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.add(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(frozenset(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_import_graph_sees_module_and_function_level_imports(tmp_path):
+    """The graph holds what the files say (so that the cycle test below can fail)."""
+    graph = import_graph()
+    assert "difflight._terms" in graph["difflight._shade"]  # `from . import _fast, _linear, _terms`
+    assert "difflight" in graph["fitting._solve"]  # `import difflight as dl`
+    assert "fitting._maps" in graph["fitting"]  # `from ._maps import fit_maps as fit_maps`
+    module = tmp_path / "mod.py"
+    module.write_text("import fitting._maps_step\n"
+                      "def f():\n    from ._maps_setup import _Problem\n"
+                      "    from . import report, _maps\n    import difflight.io as io\n")
+    assert _imports("fitting._x", module, _modules()) == {
+        "fitting._maps_step", "fitting._maps_setup", "fitting.report", "fitting._maps",
+        "difflight.io"}
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [
+        frozenset({"a", "b", "c"})]
+    assert import_cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycles():
+    """Every module of difflight/ and fitting/ stands above or below each other one: no cycle
+    of imports, counting imports inside functions (see docs/DESIGN.md, "Dependencies")."""
+    cycles = [sorted(c) for c in import_cycles(import_graph()) if c not in ALLOWED_CYCLES]
+    assert not cycles, f"import cycles: {cycles}"
