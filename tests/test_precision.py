@@ -201,6 +201,7 @@ def test_fit_float32_gbuffer(x64):
         assert err < (1e-9 if x64 else 1e-5)
 
 
+@pytest.mark.slow
 def test_fit_maps_and_batch_float16_gbuffer():
     """fit_maps and fit_batch on a float16 G-buffer: they run (in float32, the scene's dtype)."""
     gb, truth, start = _fit_problem(jnp.float16)
@@ -220,6 +221,7 @@ def test_fit_maps_and_batch_float16_gbuffer():
                                atol=1e-3)
 
 
+@pytest.mark.slow
 def test_cli_fit_float64(tmp_path):
     """`difflight fit --float64` on the README's sample files fits and writes every output."""
     samples = tmp_path / "samples"
