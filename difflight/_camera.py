@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_float, check_finite, is_concrete
+from ._checks import as_float, as_matrix, is_concrete
 from ._gbuffer import GBuffer
 from ._lights import AbstractLight
 from ._scene import Scene
@@ -33,10 +33,7 @@ class Camera(eqx.Module):
     view_matrix: Float[Array, "4 4"]
 
     def __init__(self, view_matrix):
-        m = as_float(view_matrix, "Camera.view_matrix")
-        if m.shape != (4, 4):
-            raise ValueError(f"Camera.view_matrix: expected shape (4, 4), got {tuple(m.shape)}")
-        check_finite(m, "Camera.view_matrix")
+        m = as_matrix(view_matrix, "Camera.view_matrix", (4, 4))
         if is_concrete(m):
             a = np.asarray(m, np.float64)
             tol = 1e-5 if m.dtype == jnp.float32 else 1e-10

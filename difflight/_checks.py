@@ -46,6 +46,15 @@ def as_float(x: Any, name: str) -> jax.Array:
     return jax.device_put(arr.astype(jnp.result_type(float)))
 
 
+def as_matrix(x: Any, name: str, shape: tuple[int, ...]) -> jax.Array:
+    """``as_float`` of a matrix of exactly ``shape`` with finite entries (when concrete)."""
+    m = as_float(x, name)
+    if m.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {tuple(m.shape)}")
+    check_finite(m, name)
+    return m
+
+
 def check_finite(x: jax.Array, name: str) -> None:
     """Raise ``ValueError`` naming ``name`` if a concrete ``x`` holds NaN or Inf."""
     check_rules([Rule("finite", name, x)])

@@ -19,7 +19,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._camera import Camera
-from ._checks import as_float, check_finite, is_concrete
+from ._checks import as_float, as_matrix, is_concrete
 
 __all__ = ["PerspectiveCamera", "SENSOR_FITS"]
 
@@ -148,16 +148,13 @@ class PerspectiveCamera(eqx.Module):
 
 
 def _check_K(K) -> Array:
-    k = as_float(K, "PerspectiveCamera.K")
-    if k.shape != (3, 3):
-        raise ValueError(f"PerspectiveCamera.K: expected shape (3, 3), got {tuple(k.shape)}")
-    check_finite(k, "PerspectiveCamera.K")
+    k = as_matrix(K, "PerspectiveCamera.K", (3, 3))
     if is_concrete(k):
         a = np.asarray(k, np.float64)
         if not (a[0, 0] > 0 and a[1, 1] > 0):
             raise ValueError(
                 "PerspectiveCamera.K: focal lengths K[0, 0] and K[1, 1] must be > 0 (a zero "
-                f"field of view has none), got {a[0, 0]!r}, {a[1, 1]!r}")
+                f"field of view has none), got {float(a[0, 0]):g}, {float(a[1, 1]):g}")
         if not np.allclose(a[1, 0], 0) or not np.allclose(a[2], [0, 0, 1]):
             raise ValueError(
                 "PerspectiveCamera.K: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got "
