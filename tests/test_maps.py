@@ -300,6 +300,7 @@ def test_joint_maps_and_lights_recovered(float64):
                                   np.asarray(res.params[3]))
 
 
+@pytest.mark.slow
 def test_noisy_fit_no_worse_than_per_pixel_least_squares(float64):
     """With noise, every pixel's fit is the float64 least-squares optimum of its own data:
     compared with scipy.optimize.least_squares per pixel (bounded, started at the truth),

@@ -497,6 +497,7 @@ def test_bad_mesh_files_raise_naming_the_file(tmp_path):
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shading", dl.SHADING_MODELS)
 def test_fit_on_a_mesh_recovers_material_and_light(x64, shading):
     import fitting

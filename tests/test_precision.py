@@ -143,6 +143,7 @@ def test_half_precision_computes_in_float32():
 @pytest.mark.parametrize("x64", [False, True], ids=["x32", "x64"])
 @pytest.mark.parametrize("mix", [("float32", "float64"), ("float16", "float32"),
                                  ("float64", "float32")])
+@pytest.mark.slow
 def test_gradients_in_each_leafs_dtype(x64, mix):
     """grad and jvp through mixed dtypes: finite, each leaf's cotangent in its own dtype, and
     equal to a central difference of the float64 reference."""

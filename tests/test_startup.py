@@ -56,6 +56,7 @@ def _run(cache) -> tuple[dict, str]:
     return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
 
 
+@pytest.mark.slow
 def test_cache_across_processes(tmp_path):
     """Off, cold, warm, then every entry corrupted: one test, so that pytest-xdist does not run
     the processes twice. (JAX's cache keys include the folder's path: entries do not move.)"""
