@@ -8,7 +8,7 @@ message names the argument, what was expected and what came.
 from __future__ import annotations
 
 import weakref
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -85,7 +85,7 @@ def broadcast_lights(x: jax.Array, n: int, tail: tuple[int, ...], name: str) -> 
 # --------------------------------------------------------------------------------------------
 
 
-class Rule:
+class Rule(NamedTuple):
     """One value rule on a named array: ``kind`` is ``"finite"``, ``"nonnegative"``,
     ``"nonzero"`` (no zero row of a (..., 3) array) or ``"at_most"`` (``x <= bound``
     elementwise; ``bound`` an array, named ``bound_name`` in the message, or a number).
@@ -95,10 +95,11 @@ class Rule:
     :func:`violated` turns them into one traced flag per rule for ``eqx.error_if`` inside it.
     """
 
-    __slots__ = ("kind", "name", "x", "bound", "bound_name")
-
-    def __init__(self, kind: str, name: str, x, bound=None, bound_name: str | None = None):
-        self.kind, self.name, self.x, self.bound, self.bound_name = kind, name, x, bound, bound_name
+    kind: str
+    name: str
+    x: Any
+    bound: Any = None
+    bound_name: str | None = None
 
     def message(self, detail: str = "") -> str:
         what = {
@@ -159,15 +160,15 @@ def _remember(rule: Rule) -> None:
     _PASSED[key] = weakref.ref(rule.x, lambda _, key=key: _PASSED.pop(key, None))
 
 
-def check_rules(rules: list[Rule], error: type[Exception] = ValueError) -> None:
-    """Raise ``error`` for the first rule broken by concrete values (traced ones are skipped;
+def check_rules(rules: list[Rule]) -> None:
+    """Raise ``ValueError`` for the first rule broken by concrete values (traced ones are skipped;
     an array that passed the same rule before is not read again)."""
     for rule in rules:
         arrays = [rule.x] + ([rule.bound] if isinstance(rule.bound, jax.Array) else [])
         if all(is_concrete(x) for x in arrays) and not _known_good(rule):
             problem = _host_problem(rule)
             if problem:
-                raise error(problem)
+                raise ValueError(problem)
             _remember(rule)
 
 

@@ -36,7 +36,7 @@ class LinearFog(eqx.Module):
         for name, v in (("near", self.near), ("far", self.far)):
             if v.ndim != 0:
                 raise ValueError(f"LinearFog.{name}: expected a scalar, got shape {v.shape}")
-        check_rules(self._rules()[:3])
+        check_rules(self._rules()[:3])  # finite first; the order is checked as given below
         # Compared as given (float64), before rounding: near and far 1e-9 apart are valid even
         # though float32 stores them equal (shade then treats the ramp as a step).
         if is_concrete(near) and is_concrete(far) and is_concrete(self.near):

@@ -65,16 +65,18 @@ class Scene(eqx.Module):
         self.global_ambient = ga
         self.fog = fog
         self.specular = specular
-        check_rules([Rule("nonnegative", "Scene.global_ambient", ga)])
+        check_rules(self._own_rules())
+
+    def _own_rules(self) -> list[Rule]:
+        return [Rule("nonnegative", "Scene.global_ambient", self.global_ambient)]
 
     def _rules(self) -> list[Rule]:
         """Every value rule of the scene: its own and its lights', material's and fog's."""
-        rules = [Rule("nonnegative", "Scene.global_ambient", self.global_ambient)]
+        rules = self._own_rules()
         for i, light in enumerate(self.lights):
-            for rule in light._rules():
-                rules.append(Rule(rule.kind, rule.name.replace(
-                    type(light).__name__, f"Scene.lights[{i}]", 1), rule.x, rule.bound,
-                    rule.bound_name))
+            owner = type(light).__name__
+            rules += [r._replace(name=r.name.replace(owner, f"Scene.lights[{i}]", 1))
+                      for r in light._rules()]
         rules += self.material._rules()
         if self.fog is not None:
             rules += self.fog._rules()
