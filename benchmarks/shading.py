@@ -502,27 +502,32 @@ def main(argv=None) -> int:
     results["effects"] = effects
 
     # 3b. shadows: the same workload with a given visibility, alternated with it without ----
-    vis = jnp.asarray(np.random.default_rng(2).uniform(size=(n_lights, height, width)),
-                      jnp.float32)
+    # One (N, H, W) array in three dtypes: bool (dl.visibility's hard shadows, 1 byte per light
+    # and sample), float16 and float32 (soft shadows, 2 and 4 bytes): the pass is bound by
+    # memory traffic, so each byte it reads more shows.
+    soft = np.random.default_rng(2).uniform(size=(n_lights, height, width))
+    vis = {"bool": jnp.asarray(soft > 0.3), "float16": jnp.asarray(soft, jnp.float16),
+           "float32": jnp.asarray(soft, jnp.float32)}
     f_args, fb_args = dl_args(x, weight)
     df, dfb = dl_functions()
     vf, vfb = dl_visibility_functions()
-    exes = {"forward": compiled(df, f_args)[0], "forward_backward": compiled(dfb, fb_args)[0],
-            "forward_vis": compiled(vf, f_args + (vis,))[0],
-            "forward_backward_vis": compiled(vfb, fb_args + (vis,))[0]}
-    shadow = alternated({
-        "forward": lambda: exes["forward"](*f_args),
-        "forward_vis": lambda: exes["forward_vis"](*f_args, vis)}, reps)
-    shadow.update(alternated({
-        "forward_backward": lambda: exes["forward_backward"](*fb_args),
-        "forward_backward_vis": lambda: exes["forward_backward_vis"](*fb_args, vis)},
-        max(3, reps // 2)))
-    shadow["ratio_forward"] = shadow["forward_vis"]["median_ms"] / shadow["forward"]["median_ms"]
-    shadow["ratio_forward_backward"] = (shadow["forward_backward_vis"]["median_ms"]
-                                        / shadow["forward_backward"]["median_ms"])
+    fwd = {"none": compiled(df, f_args)[0]}
+    fwb = {"none": compiled(dfb, fb_args)[0]}
+    for k, v in vis.items():
+        fwd[k] = compiled(vf, f_args + (v,))[0]
+        fwb[k] = compiled(vfb, fb_args + (v,))[0]
+    shadow = {"forward": alternated(
+        {k: (lambda e=e, k=k: e(*f_args, *((vis[k],) if k in vis else ())))
+         for k, e in fwd.items()}, reps)}
+    shadow["forward_backward"] = alternated(
+        {k: (lambda e=e, k=k: e(*fb_args, *((vis[k],) if k in vis else ())))
+         for k, e in fwb.items()}, max(3, reps // 2))
+    shadow["ratios"] = {kind: {k: shadow[kind][k]["median_ms"] / shadow[kind]["none"]["median_ms"]
+                               for k in vis} for kind in ("forward", "forward_backward")}
     results["visibility"] = shadow
-    print(f"visibility: forward x{shadow['ratio_forward']:.2f}, forward + gradient "
-          f"x{shadow['ratio_forward_backward']:.2f}", flush=True)
+    print("visibility (ratio to none): " + "; ".join(
+        f"{kind}: " + ", ".join(f"{k} x{r:.2f}" for k, r in rs.items())
+        for kind, rs in shadow["ratios"].items()), flush=True)
 
     # 4. peak RSS, each in its own process -----------------------------------------------------
     rss = {}
@@ -624,14 +629,15 @@ def markdown(r: dict) -> str:
                      f"{cell(e, 'forward_backward')} |")
     if "visibility" in r:
         v = r["visibility"]
+        kinds = list(v["ratios"]["forward"])
         lines += ["", "Shadows: the workload with a given visibility (`visibility=`, one (N, H, W) "
-                  "array), timed in alternation with the same workload without it:", "",
-                  "| | without (ms) | with visibility (ms) | ratio |", "|---|---|---|---|",
-                  f"| forward | {v['forward']['median_ms']:.1f} | "
-                  f"{v['forward_vis']['median_ms']:.1f} | {v['ratio_forward']:.2f} |",
-                  f"| forward + gradient | {v['forward_backward']['median_ms']:.1f} | "
-                  f"{v['forward_backward_vis']['median_ms']:.1f} | "
-                  f"{v['ratio_forward_backward']:.2f} |"]
+                  "array of the dtype named), timed in alternation with the same workload "
+                  "without it (ms; the ratio to *none* in brackets):", "",
+                  "| | none | " + " | ".join(kinds) + " |", "|---" * (len(kinds) + 2) + "|"]
+        for kind, label in (("forward", "forward"), ("forward_backward", "forward + gradient")):
+            lines.append(f"| {label} | {v[kind]['none']['median_ms']:.1f} | " + " | ".join(
+                f"{v[kind][k]['median_ms']:.1f} ({v['ratios'][kind][k]:.2f}x)" for k in kinds)
+                + " |")
     lines += ["", "Peak RSS of one forward + backward (compile included), each in a fresh "
               "process:", "", "| implementation | size | lights | peak RSS (MB) | RSS before "
               "(MB) | XLA temp (MB) |", "|---|---|---|---|---|---|"]
