@@ -265,7 +265,8 @@ for i, o in enumerate(spec["objects"]):
         bpy.ops.mesh.primitive_plane_add(size=o["size"])
     obj = bpy.context.active_object
     obj.data.materials.append(diffuse(f"m{i}", o["colour"]))
-    obj.visible_shadow = False  # no occluders: difflight does not model shadows yet
+    # Occluders only where the render asks for them (difflight's shadows: dl.visibility).
+    obj.visible_shadow = bool(spec.get("shadows", False))
 cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
 sc.collection.objects.link(cam)
 sc.camera = cam
@@ -334,6 +335,8 @@ def _scene_spec(light, *, objects=None, **extra):
 
 POINT = {"type": "POINT", "energy": P, "color": COLOUR, "location": [1.5, -1.0, 3.0],
          "rotation": [0.0, 0.0, 0.0]}
+SIDE = {"type": "POINT", "energy": P, "color": COLOUR, "location": [3.0, 0.6, 2.5],
+        "rotation": [0.0, 0.0, 0.0]}  # the sphere's shadow falls beside it, in view
 SUN = {"type": "SUN", "energy": 3.0, "color": COLOUR, "location": [0.0, 0.0, 5.0],
        "rotation": [0.5, 0.3, 0.0]}
 SPOT = {"type": "SPOT", "energy": P, "color": [1.0, 1.0, 1.0], "location": [0.0, 0.3, 2.5],
@@ -346,6 +349,7 @@ RENDERS = {
     "sun": (_scene_spec(SUN, camera={"shift_x": 0.08, "shift_y": -0.05, "lens": 40.0,
                                      "sensor_fit": "VERTICAL", "sensor_height": 20.0}), []),
     "spot": (_scene_spec(SPOT, objects=[{"kind": "plane", "size": 9.0, "colour": KD}]), []),
+    "shadow": (_scene_spec(SIDE, shadows=True), []),
 }
 
 
@@ -519,3 +523,68 @@ def test_bpy_fit_recovers_intensity_and_colour(renders):
     start = eqx.tree_at(lambda s: s.material.kd, b.scene, jnp.asarray([0.5, 0.5, 0.5]))
     r = fitting.fit(start, (b.gbuffer, b.target), free=lambda s: s.material.kd)
     np.testing.assert_allclose(np.asarray(r.scene.material.kd), KD, rtol=1e-4)
+
+
+def _mesh_view(folder, b):
+    """The export's meshes.glb (world space) rasterized through the camera of camera.json."""
+    mesh = dl.io.read_mesh(folder / "meshes.glb")
+    w, h = b.intrinsics["resolution"]
+    camera = dl.PerspectiveCamera.from_intrinsics(b.camera, blender.camera_matrix(b.intrinsics),
+                                                  int(w), int(h))
+    return mesh, camera, dl.rasterize(mesh, camera)
+
+
+def test_bpy_meshes_glb_lines_up_with_blenders_camera_and_passes(renders):
+    """meshes.glb read as it is (Z up, world space) and rasterized through camera.json's
+    camera covers Blender's mask, and its view-space positions are Blender's Position pass."""
+    b = _read(renders["point"])
+    mesh, camera, frags = _mesh_view(renders["point"], b)
+    want, unsure = _pixel_centre_hits(b)
+    mask = np.asarray(frags.mask)
+    np.testing.assert_array_equal(mask[~unsure], want[~unsure])
+    both = mask & np.asarray(b.gbuffer.mask)
+    p = np.asarray(dl.interpolate(mesh, frags, camera).position, np.float64)[both]
+    assert both.sum() > 1500
+    # Cycles writes Position at the pixel centre (measured: 7e-7 median, 3.6e-6 at most, in
+    # scene units ~5 away; float32 is 5e-7 there)
+    err = np.linalg.norm(p - np.asarray(b.gbuffer.position, np.float64)[both], axis=-1)
+    assert np.median(err) < 1e-5 and err.max() < 1e-4, (np.median(err), err.max())
+
+
+def test_bpy_cast_shadow_from_visibility_and_fit_with_it(renders):
+    """Issue 19's case: Cycles renders the sphere's cast shadow on the plane. dl.visibility on
+    meshes.glb puts V = 0 where Cycles has no direct light; with V held fixed a fit of the
+    light's intensity recovers Blender's to 1e-4 over every pixel (shadowed ones included),
+    where without V it is pulled off. Pixels next to a shadow edge (V differs within their
+    3 x 3 neighbourhood: the pixel filter blends lit and shadowed samples there) are left out."""
+    folder = renders["shadow"]
+    b = _read(folder)
+    mesh, camera, frags = _mesh_view(folder, b)
+    (v,) = dl.visibility(mesh, io.read_scene(folder / "scene.json"), frags, camera)
+    v = np.asarray(v)[0]
+    pad = np.pad(v, 1, mode="edge")
+    window = np.stack([pad[i:i + v.shape[0], j:j + v.shape[1]] for i in range(3)
+                       for j in range(3)])
+    interior = window.all(0) | ~window.any(0)
+    mask = np.asarray(b.gbuffer.mask) & np.asarray(frags.mask) & interior
+    lit = np.asarray(dl.shade(b.scene, b.gbuffer), np.float64).max(-1)
+    shadowed = mask & ~v & (lit > 1e-2)  # the light would reach these, but the sphere is in the way
+    assert shadowed.sum() > 100, shadowed.sum()
+    # Cycles' direct light is 0 exactly where difflight's shadow rays are blocked
+    assert np.max(b.target[shadowed]) < 1e-6 * np.max(b.target)
+    shaded = np.asarray(dl.shade(b.scene, b.gbuffer, visibility=(v[None],)), np.float64)
+    rel = (np.abs(shaded - b.target) / np.maximum(b.target, 1e-6))[mask & v & (b.target.max(-1)
+                                                                              > 1e-3)]
+    assert np.median(rel) < 2e-5 and np.quantile(rel, 0.99) < 1e-3, (np.median(rel), rel.max())
+
+    want = np.array(COLOUR) * P / (4 * np.pi**2)
+    start = eqx.tree_at(lambda s: s.lights[0].diffuse, b.scene, b.scene.lights[0].diffuse * 0.6)
+    gbuffer = dl.GBuffer(b.gbuffer.normal, b.gbuffer.position, b.gbuffer.albedo,
+                         jnp.asarray(mask))
+    got = {}
+    for name, vis in (("with", (jnp.asarray(v[None]),)), ("without", None)):
+        r = fitting.fit(start, fitting.Observation(gbuffer, b.target, visibility=vis),
+                        free=lambda s: s.lights[0].diffuse)
+        got[name] = np.asarray(r.scene.lights[0].diffuse)[0]
+    np.testing.assert_allclose(got["with"], want, rtol=1e-4)  # measured: 1.9e-5
+    assert np.max(np.abs(got["without"] / want - 1)) > 1e-2, got["without"] / want  # 4.9 %
