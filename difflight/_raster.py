@@ -76,11 +76,21 @@ def _check_camera(camera) -> PerspectiveCamera:
     return camera
 
 
-def _view_vertices_np(mesh: Mesh, camera: PerspectiveCamera) -> np.ndarray:
+def _view_points(points: np.ndarray, camera: PerspectiveCamera) -> np.ndarray:
+    """World points (..., 3) in view space, float64, written out per coordinate, so that a
+    point's view coordinates do not depend on which array it came in (a matrix product's
+    blocking could change its roundings)."""
     m = np.asarray(camera.view.view_matrix, np.float64)
-    return np.asarray(mesh.vertices, np.float64) @ m[:3, :3].T + m[:3, 3]
+    p = np.asarray(points, np.float64)
+    return np.stack([p[..., 0] * m[i, 0] + p[..., 1] * m[i, 1] + p[..., 2] * m[i, 2] + m[i, 3]
+                     for i in range(3)], axis=-1)
 
 
+def _view_vertices_np(mesh: Mesh, camera: PerspectiveCamera) -> np.ndarray:
+    return _view_points(mesh.vertices, camera)
+
+
+PER_PIXEL_PLANES = 1.0  # faces per pixel above which rasterize forms the planes per hit pixel
 _DEVICE = None  # one Embree device for the process (creating one starts its thread pool)
 _SCENES: OrderedDict = OrderedDict()  # id(vertices) -> (weakref, faces, Embree scene)
 _CACHED_FACES = 2_000_000  # keep at most this many triangles' BVHs (the newest always stays)
@@ -167,9 +177,13 @@ def _face_planes(tri: np.ndarray, faces: np.ndarray) -> np.ndarray:
     (rows 3-5), ``c2 = p0 x e1`` (rows 6-8) and ``det = p0 . n`` (row 9), with ``e1 = p1 - p0``,
     ``e2 = p2 - p0`` (:class:`_PixelFaces` gives the formulas). Planar, so that each per-pixel
     gather reads one small contiguous row."""
-    p = tri[faces]
+    return _corner_planes(tri[faces])
+
+
+def _corner_planes(p: np.ndarray) -> np.ndarray:
+    """:func:`_face_planes` of the triangles whose view-space corners are ``p`` (F, 3, 3)."""
     p0, e1, e2 = p[:, 0], p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-    out = np.empty((10, len(faces)))
+    out = np.empty((10, len(p)))
     out[0:3] = np.cross(e1, e2).T
     out[3:6] = np.cross(e2, p0).T
     out[6:9] = np.cross(p0, e1).T
@@ -240,8 +254,16 @@ def rasterize(mesh: Mesh, camera: PerspectiveCamera, *, backend: str = "auto") -
                               _embree_scene is not None)
     h, w = camera.shape
     x, y = (np.asarray(r, np.float64) for r in camera.ray_planes())  # (1 or H, W), (H, 1)
-    tri = _view_vertices_np(mesh, camera)
-    planes = _face_planes(tri, mesh.faces)
+    # The face planes that the barycentrics read: of every face, or, for a mesh of more faces
+    # than the image has pixels, of each hit pixel's face (the same numbers, from
+    # _view_points and _corner_planes; O(min(F, pixels)) work: 0.8-2.1 s a call for all
+    # 1.3M faces of an icosphere against 1024 x 1024 pixels, most of a cached call).
+    per_pixel = backend == "embree" and len(mesh.faces) > PER_PIXEL_PLANES * h * w
+    if per_pixel:
+        world = np.asarray(mesh.vertices, np.float64)
+    else:
+        tri = _view_vertices_np(mesh, camera)
+        planes = _face_planes(tri, mesh.faces)
     dtype = jnp.result_type(mesh.vertices.dtype)
 
     def xs(rows: slice) -> np.ndarray:
@@ -263,8 +285,16 @@ def rasterize(mesh: Mesh, camera: PerspectiveCamera, *, backend: str = "auto") -
 
     def band(rows: slice) -> None:  # Embree's loop and NumPy's kernels release the GIL
         face[rows] = find(rows)
-        _host_barycentrics(planes, face[rows], xs(rows), y[rows],
-                           bary[rows], depth[rows])
+        if not per_pixel:
+            _host_barycentrics(planes, face[rows], xs(rows), y[rows], bary[rows], depth[rows])
+            return
+        seen = face[rows]
+        hit = seen >= 0
+        local = np.full(seen.shape, -1, np.int64)
+        local[hit] = np.arange(np.count_nonzero(hit))
+        own = _corner_planes(_view_points(world[mesh.faces[seen[hit]]], camera))
+        own = np.concatenate([own, np.zeros((10, 1))], axis=1)  # a column for a band of misses
+        _host_barycentrics(own, local, xs(rows), y[rows], bary[rows], depth[rows])
 
     n = min(_threads() if backend == "embree" else 1, h)
     bands = [slice(i * h // n, (i + 1) * h // n) for i in range(n)]

@@ -113,6 +113,33 @@ def test_rasterize_matches_moller_trumbore_and_numpy_backend(x64):
     assert np.all((np.asarray(slow.face).ravel() == face) | edge)
 
 
+def test_rasterize_planes_of_every_face_or_of_each_hit_pixel_agree(monkeypatch):
+    """A mesh of more faces than pixels gets its barycentrics from the planes of the hit
+    pixels' faces only (difflight/_raster.py): the same fragments, bit for bit, as from the
+    planes of every face; and the pixels there do see the right place on the sphere."""
+    from difflight import _raster
+
+    mesh, cam = icosphere(4), camera()  # 5120 faces, H x W pixels
+    assert mesh.face_count > H * W
+    got = {}
+    for ratio in (1e9, 0.0):  # every face's planes; each hit pixel's
+        monkeypatch.setattr(_raster, "PER_PIXEL_PLANES", ratio)
+        got[ratio] = dl.rasterize(mesh, cam)
+        assert np.asarray(got[ratio].mask).any() and not np.asarray(got[ratio].mask).all()
+    for name in ("face", "barycentric", "mask", "depth"):
+        np.testing.assert_array_equal(np.asarray(getattr(got[0.0], name)),
+                                      np.asarray(getattr(got[1e9], name)), err_msg=name)
+    monkeypatch.setattr(_raster, "PER_PIXEL_PLANES", 1.0)  # the default takes this path
+    frags = dl.rasterize(mesh, cam)
+    np.testing.assert_array_equal(np.asarray(frags.barycentric),
+                                  np.asarray(got[0.0].barycentric))
+    m = np.asarray(frags.mask)
+    p = np.asarray(dl.interpolate(mesh, frags, cam).position, np.float64)[m]
+    centre = np.asarray(cam.view.point(jnp.asarray([0.0, 0.0, -4.0])), np.float64)
+    r = np.linalg.norm(p - centre, axis=-1)  # on the icosphere: between its in- and circumradius
+    assert np.all(r <= 1 + 1e-6) and np.all(r > 0.98)
+
+
 def test_barycentrics_sum_to_one_and_positions_lie_on_the_mesh(x64):
     mesh, cam = icosphere(2), camera(eye=(0.4, 0.3, 0.0), target=(0.0, 0.0, -4.0))
     frags = dl.rasterize(mesh, cam)
