@@ -145,7 +145,7 @@ def write_outputs(out: Path, meta: dict, result: dict) -> None:
           "Wall clock (what a user waits) and the CPU time of all the process's threads "
           "(medians). A call runs its chunks in one thread per core: on an idle 2-core machine "
           "its wall clock would lie between half its CPU time (perfect scaling) and its CPU "
-          "time; under the other jobs' load it is more. This machine was never idle.", "",
+          "time; under the other jobs' load it is more (the load averages above).", "",
           "| case | rays traced | median wall s | median CPU s | all runs (wall) s |",
           "|---|---|---|---|---|"]
     for name, case in c.items():
