@@ -5,6 +5,11 @@ The command line is the application layer above both packages: ``render`` uses o
 and the rest are imported inside the commands, so ``difflight --help`` and bad arguments answer
 without loading them.
 
+Meshes: ``render --mesh FILE --camera CAM`` and ``fit SCENE --target IMAGE --mesh FILE
+--camera CAM`` (a scene file's ``mesh`` and ``camera`` entries serve as defaults); ``CAM`` is a
+``.json``/``.toml`` file holding the scene file's camera table (or a scene file with one), or the
+table inline as a JSON object (an argument starting with ``{``).
+
 Exit codes: 0 done (and, for ``demo``/``fit``, converged), 1 the fit did not converge (its
 outputs are written all the same), 2 bad input or an error (one line on stderr, no traceback).
 Compiled programs are kept in JAX's persistent compilation cache (difflight/_cache.py).
@@ -17,6 +22,7 @@ import os
 import sys
 import warnings
 from pathlib import Path
+from typing import Any, NamedTuple
 
 __all__ = ["main", "build_parser"]
 
@@ -26,6 +32,21 @@ _IMAGE_OUT = {".png": "8-bit sRGB", ".exr": "float32 linear", ".tif": "float32 l
               ".tiff": "float32 linear", ".npy": "float32 linear"}
 _FLOAT_OUT = (".npy", ".tif", ".tiff", ".exr")
 _BYTES_PER_PIXEL = 160  # render's peak memory per pixel, measured at 2048 x 2048 (~0.9 GB)
+# difflight.SHADING_MODELS, spelled out so that the parser imports nothing heavy (a test checks)
+SHADING_MODELS = ("phong", "gouraud", "flat")
+_SHADING_HELP = ("the shading model, where the lighting equation is evaluated on the mesh: "
+                 "phong = Phong shading (normals and positions interpolated, the equation per "
+                 "pixel), gouraud (the equation per vertex, colours interpolated), flat (one "
+                 "colour per face). Not the specular model (the scene file's specular, render's "
+                 "--specular: Phong or Blinn-Phong highlights). Default: the scene file's mesh "
+                 "entry's, else phong")
+_SHADOWS_HELP = ("cast shadows (Embree shadow rays from every pixel to every light; phong "
+                 "shading only); --no-shadows overrides a scene file's shadows = true")
+_CAMERA_HELP = ("the camera that sees the mesh: a .json/.toml file with the scene file's camera "
+                "table (width, height; eye + target [+ up], view_matrix or matrix_world; fov_y "
+                "in radians, K, or Blender's lens [+ sensor_width, ...]), or that table inline "
+                "as JSON, e.g. '{\"width\": 64, \"height\": 48, \"eye\": [0, 0, 3], "
+                "\"target\": [0, 0, 0], \"fov_y\": 0.7}'. Default: the scene file's camera")
 
 
 class BadInput(ValueError):
@@ -55,11 +76,13 @@ def _cache_location() -> str:
 def _add_render(sub, parents) -> None:
     p = sub.add_parser(
         "render", parents=parents,
-        help="shade the built-in scene or a G-buffer file; write an image",
+        help="shade the built-in scene, a G-buffer file or a mesh; write an image",
         description="Shade the built-in sphere-on-a-plane scene (one point, one directional and "
-        "one spot light), or a G-buffer file (.npz, multilayer .exr, or a folder) with the "
-        "built-in lights or a scene file, and write the image: .png 8-bit sRGB, or .exr/.tif/.npy "
-        "float32 linear.",
+        "one spot light), or a G-buffer file (.npz, multilayer .exr, or a folder), or a mesh "
+        "file seen through a camera, with the built-in lights or a scene file, and write the "
+        "image: .png 8-bit sRGB, or .exr/.tif/.npy float32 linear. A mesh, its camera and the "
+        "scene file's lights are in world space; without --scene the built-in lights are in the "
+        "camera's view space (they move with it).",
         epilog=EXIT_CODES,
     )
     p.add_argument("--gbuffer", type=Path, default=None,
@@ -70,8 +93,17 @@ def _add_render(sub, parents) -> None:
     p.add_argument("--scene", type=Path, default=None,
                    help="scene file (.json/.toml) instead of the built-in lights and material; "
                    "its fitting settings (free, constraints) are ignored")
-    p.add_argument("--width", type=int, default=256, help="built-in scene width in pixels (256)")
-    p.add_argument("--height", type=int, default=192, help="built-in scene height in pixels (192)")
+    p.add_argument("--mesh", type=Path, default=None,
+                   help="mesh file (.obj, .ply, .stl, .glb, .gltf; world space) to rasterize "
+                   "and shade instead of a G-buffer. Default: the scene file's mesh entry")
+    p.add_argument("--camera", default=None, metavar="CAM", help=_CAMERA_HELP)
+    p.add_argument("--shading", choices=SHADING_MODELS, default=None, help=_SHADING_HELP)
+    p.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=None,
+                   help=_SHADOWS_HELP)
+    p.add_argument("--width", type=int, default=None,
+                   help="built-in scene width in pixels (256; a mesh's camera gives its own)")
+    p.add_argument("--height", type=int, default=None,
+                   help="built-in scene height in pixels (192)")
     p.add_argument("--specular", choices=["blinn", "phong", "none"], default=None,
                    help="specular model (default: the scene's; blinn for the built-in scene)")
     p.add_argument("--fog", action="store_true",
@@ -95,10 +127,12 @@ def _check_render_args(args) -> None:
                            f"{out} (use {', '.join(allowed)})")
         if out.exists() and not args.overwrite:
             raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
-    if args.gbuffer is None:
-        if args.width < 1 or args.height < 1:
-            raise BadInput(f"--width/--height: must be >= 1, got {args.width}x{args.height}")
-        _check_memory(args.height, args.width)
+    if args.gbuffer is None and args.mesh is None:
+        width = 256 if args.width is None else args.width
+        height = 192 if args.height is None else args.height
+        if width < 1 or height < 1:
+            raise BadInput(f"--width/--height: must be >= 1, got {width}x{height}")
+        _check_memory(height, width)
 
 
 def _available_bytes() -> int | None:
@@ -116,23 +150,24 @@ def _available_bytes() -> int | None:
         return None
 
 
-def _check_memory(height: int, width: int) -> None:
+def _check_memory(height: int, width: int, flag: str = "--width/--height") -> None:
     need = height * width * _BYTES_PER_PIXEL
     have = _available_bytes()
     if have is not None and need > have:
-        raise BadInput(f"--width/--height: a {width}x{height} render would need about "
+        raise BadInput(f"{flag}: a {width}x{height} render would need about "
                        f"{need / 1e9:.3g} GB of memory, {have / 1e9:.3g} GB are available")
 
 
-def _read_scene(path: Path, *, free=None) -> tuple:
+def _read_scene(path: Path, *, free=None, data: dict | None = None) -> tuple:
     """``(scene, fit_spec)`` of a scene file; the fit section is checked only when it is used.
 
     ``free=None`` ignores the file's fit section (rendering); a list replaces the file's
     ``free`` and drops its constraints on parameters no longer free (with a note on stderr).
+    ``data``: the file's parsed contents, if read already.
     """
     from . import _scenefile
 
-    data = _scenefile._load(path)
+    data = _scenefile._load(path) if data is None else data
     scene = _scenefile.scene_from_dict(data, base_dir=path.parent, source=str(path))
     if free is None:
         return scene, None
@@ -148,18 +183,193 @@ def _read_scene(path: Path, *, free=None) -> tuple:
     return scene, _scenefile.fit_spec_from_dict(data, scene, source=str(path))
 
 
-def _render_inputs(args):
-    import difflight as dl
-    from difflight import io
+class MeshSetup(NamedTuple):
+    """A mesh to shade and the cameras that see it (one per view), from flags or a scene file.
 
+    ``path`` is the mesh file; ``camera_tables`` the camera tables as given (written back into
+    a fitted scene file); ``shading`` the shading model and ``shadows`` whether shadows are cast.
+    """
+
+    mesh: Any
+    path: Path
+    cameras: list
+    camera_tables: list
+    shading: str
+    shadows: bool
+
+
+def _camera_from_arg(text: str) -> tuple:
+    """``(camera, table)`` of a ``--camera`` value: inline JSON (starting with ``{``) or a
+    .json/.toml file holding a camera table (at the top, or as a scene file's ``camera``)."""
+    import json
+
+    from . import _scenefile
+
+    if text.lstrip().startswith("{"):
+        try:
+            table = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise BadInput(f"--camera: invalid inline JSON at column {err.colno}: "
+                           f"{err.msg}") from None
+        source, keypath = "--camera", ""
+    else:
+        path = Path(text)
+        if path.suffix.lower() not in (".json", ".toml"):
+            raise BadInput(f"--camera: {text}: expected a .json or .toml camera file, or an "
+                           "inline JSON object {...}")
+        try:
+            data = _scenefile._load(path)
+        except _scenefile.SceneFileError as err:
+            raise BadInput(f"--camera: {err}") from None
+        table, keypath = (data["camera"], "camera") if "camera" in data else (data, "")
+        source = f"--camera: {path}"
+    return _scenefile.camera_from_dict(table, source=source, keypath=keypath), table
+
+
+def _read_mesh(path: Path, where: str):
+    from . import io
+
+    try:
+        return io.read_mesh(path)
+    except (OSError, ValueError) as err:
+        raise BadInput(f"{where}: {err}") from None
+
+
+def _mesh_setup(args, scene_path: Path | None, data: dict | None, *, gbuffer_flag: str | None,
+                views: int, need: str | None = None) -> MeshSetup | None:
+    """The mesh, cameras, shading and shadows of a command, or None (no mesh: G-buffer input
+    or the built-in scene). Flags win over the scene file's ``mesh`` and ``camera`` entries.
+
+    ``gbuffer_flag``: the G-buffer option the command was given (mesh flags are then refused
+    and the file's mesh ignored, with a note); ``views``: how many cameras are needed (one
+    ``--camera`` serves all); ``need``: the flag that needs a mesh (an error without one).
+    """
+    from . import _scenefile
+
+    file_mesh = file_camera = None
+    if data is not None:
+        if "mesh" in data:
+            file_mesh = _scenefile.mesh_spec_from_dict(data["mesh"], base_dir=scene_path.parent,
+                                                       source=str(scene_path))
+        if "camera" in data:
+            file_camera = (_scenefile.camera_from_dict(data["camera"], source=str(scene_path)),
+                           data["camera"])
+    cameras = args.camera if isinstance(args.camera, list) else (
+        None if args.camera is None else [args.camera])
+    flags = [f for f, v in (("--mesh", args.mesh), ("--camera", cameras),
+                            ("--shading", args.shading), ("--shadows", args.shadows))
+             if v is not None]
+    if gbuffer_flag is not None:
+        if flags:
+            raise BadInput(f"{flags[0]}: a mesh option, not together with {gbuffer_flag} (a "
+                           "G-buffer is rasterized already, in its camera's view space): give "
+                           "a mesh or a G-buffer")
+        if file_mesh is not None or file_camera is not None:
+            print(f"note: {gbuffer_flag}: shades the G-buffer; {scene_path}'s mesh and camera "
+                  "are not used", file=sys.stderr)
+        return None
+    if args.mesh is None and file_mesh is None:
+        if need is not None or flags:
+            raise BadInput(f"{need or flags[0]}: needs a mesh: give --mesh FILE or a mesh "
+                           "entry in the scene file")
+        return None
+    if args.mesh is not None:
+        path, mesh_where = args.mesh, "--mesh"
+    else:
+        path, mesh_where = file_mesh["file"], f"{scene_path}: mesh.file"
+    if cameras:
+        if len(cameras) not in (1, views):
+            raise BadInput(f"--camera: given {len(cameras)} times for {views} target(s); give "
+                           "it once (for every target) or once per --target")
+        pairs = [_camera_from_arg(c) for c in cameras]
+    elif file_camera is not None:
+        pairs = [file_camera]
+    else:
+        raise BadInput("--camera: a mesh needs a camera: give --camera (a .json/.toml file or "
+                       "an inline JSON object) or a camera table in the scene file")
+    pairs = pairs * views if len(pairs) == 1 else pairs
+    shading = args.shading or (file_mesh or {}).get("shading") or "phong"
+    shadows = args.shadows if args.shadows is not None else bool(
+        (file_mesh or {}).get("shadows"))
+    if shadows and shading != "phong":
+        raise BadInput(f"--shadows: shadows need --shading phong (the visibility is per pixel), "
+                       f"got {shading}")
+    for camera, _ in pairs:
+        _check_memory(camera.height, camera.width, "--camera")
+    mesh = _read_mesh(path, mesh_where)
+    return MeshSetup(mesh, Path(path), [c for c, _ in pairs], [t for _, t in pairs], shading,
+                     shadows)
+
+
+def _check_kd(scene, setup: MeshSetup, scene_path: Path | None) -> None:
+    """K_d from exactly one place: the scene's material.kd or the mesh's vertex colours."""
+    where = f"{scene_path}: material.kd" if scene_path is not None else "material.kd"
+    if scene.material.kd is not None and setup.mesh.colors is not None:
+        raise BadInput(f"{where}: the mesh {setup.path} has vertex colours too; write "
+                       "kd = \"albedo\" in the scene file to shade with the colours, or drop "
+                       "them from the mesh")
+    if scene.material.kd is None and setup.mesh.colors is None:
+        raise BadInput(f"{where}: \"albedo\" takes K_d from the mesh's vertex colours, but "
+                       f"{setup.path} has none; give kd a value")
+
+
+def _lights_to_world(scene, view):
+    """The scene with its lights, given in the view space of ``view``, moved to world space."""
+    import numpy as np
+
+    import difflight as dl
+
+    m = np.asarray(view.view_matrix, np.float64)
+    inverse = np.eye(4)
+    inverse[:3, :3] = m[:3, :3].T
+    inverse[:3, 3] = -m[:3, :3].T @ m[:3, 3]
+    return dl.Camera(inverse).transform(scene)
+
+
+def shade_setup(scene, setup: MeshSetup, view: int = 0, *, fragments=None):
+    """``dl.shade_mesh`` of the setup's mesh through its ``view``-th camera, as NumPy."""
+    import numpy as np
+
+    import difflight as dl
+
+    camera = setup.cameras[view]
+    fragments = dl.rasterize(setup.mesh, camera) if fragments is None else fragments
+    if not np.any(np.asarray(fragments.mask)):
+        print(f"note: --camera: the mesh {setup.path} covers no pixel (the image is background); "
+              "check the camera's view", file=sys.stderr)
+    # the mesh refused NaN/Inf at construction: "mask" changes no value (and is cacheable)
+    return np.asarray(dl.shade_mesh(scene, setup.mesh, fragments, camera, setup.shading,
+                                    shadows=setup.shadows, nonfinite="mask"))
+
+
+def _render_inputs(args):
+    """``(scene, gbuffer, setup)``: a G-buffer (``setup`` None) or a mesh (``gbuffer`` None)."""
+    import difflight as dl
+    from difflight import _scenefile, io
+
+    data = None if args.scene is None else _scenefile._load(args.scene)
+    setup = _mesh_setup(args, args.scene, data, views=1,
+                        gbuffer_flag=None if args.gbuffer is None else "--gbuffer")
+    if setup is not None and (args.width is not None or args.height is not None):
+        raise BadInput("--width/--height: the camera gives a mesh's image size (its width and "
+                       "height)")
     if args.scene is not None:
-        scene, _ = _read_scene(args.scene)
+        scene, _ = _read_scene(args.scene, data=data)
         if args.specular is not None or args.fog:
             scene = _override(scene, args.specular, args.fog)
     else:
         scene = dl.scenes.demo_scene(specular=_specular(args.specular or "blinn"), fog=args.fog)
+    if setup is not None:
+        if args.scene is None:
+            scene = _lights_to_world(scene, setup.cameras[0].view)
+            if setup.mesh.colors is not None:
+                scene = _scene_without_kd(scene)  # the built-in kd yields to the colours
+        _check_kd(scene, setup, args.scene)
+        return scene, None, setup
     if args.gbuffer is None:
-        return scene, dl.scenes.sphere_on_plane(args.height, args.width)
+        height = 192 if args.height is None else args.height
+        width = 256 if args.width is None else args.width
+        return scene, dl.scenes.sphere_on_plane(height, width), None
     gbuffer = io.read_gbuffer(args.gbuffer)
     shape = tuple(gbuffer.shape)
     if len(shape) != 2 and args.output.suffix.lower() != ".npy":
@@ -169,7 +379,7 @@ def _render_inputs(args):
         raise BadInput(f"--gbuffer: {args.gbuffer} has no samples (shape {shape})")
     if gbuffer.albedo is not None and args.scene is None:
         scene = _scene_without_kd(scene)  # the built-in scene's kd yields to the albedo
-    return scene, gbuffer
+    return scene, gbuffer, None
 
 
 def _specular(name: str):
@@ -197,10 +407,13 @@ def _render(args) -> int:
     from difflight import io
 
     _check_render_args(args)
-    scene, gbuffer = _render_inputs(args)
-    # read_gbuffer has refused NaN/Inf inside the mask, so "mask" changes no value; unlike
-    # "raise" it compiles without a host callback, which JAX's persistent cache can store.
-    image = np.asarray(dl.shade(scene, gbuffer, nonfinite="mask"))
+    scene, gbuffer, setup = _render_inputs(args)
+    if setup is not None:
+        image = shade_setup(scene, setup)
+    else:
+        # read_gbuffer has refused NaN/Inf inside the mask, so "mask" changes no value; unlike
+        # "raise" it compiles without a host callback, which JAX's persistent cache can store.
+        image = np.asarray(dl.shade(scene, gbuffer, nonfinite="mask"))
     suffix = args.output.suffix.lower()
     detail = ""
     if suffix == ".png":
@@ -211,6 +424,9 @@ def _render(args) -> int:
     else:
         io.write_image(args.output, image, overwrite=args.overwrite)
     size = "x".join(str(n) for n in image.shape[1::-1]) if image.ndim == 3 else str(image.shape)
+    if setup is not None:
+        detail += f"; {setup.path.name}, {setup.shading} shading" + (
+            ", shadows" if setup.shadows else "")
     print(f"wrote {args.output} ({size}{detail})")
     if args.float_output:
         io.write_float_image(args.float_output, image, overwrite=args.overwrite)
@@ -244,22 +460,38 @@ def _add_fitting_commands(sub, parents) -> None:
         "fit", parents=parents,
         help="fit a scene file's free parameters to target images",
         description="Fit the parameters listed under `free` in a scene file (JSON/TOML; optional "
-        "[constraints] {min, max}) to one or more target images, each with its G-buffer. Writes "
-        "the fitted scene file, the fitted image(s) and report.json to the output folder.",
+        "[constraints] {min, max}) to one or more target images, each with its G-buffer "
+        "(--observation) or each an image of a mesh through a camera (--target; lights in the "
+        "mesh's world space). Writes the fitted scene file, the fitted image(s) and report.json "
+        "to the output folder.",
         epilog=EXIT_CODES,
     )
     f.add_argument("scene", type=Path, help="scene file (.json or .toml): the initial guess")
     f.add_argument("--observation", nargs=2, action="append", metavar=("GBUFFER", "TARGET"),
-                   type=Path, required=True,
+                   type=Path, default=None,
                    help="a G-buffer file (.npz, .exr, or folder) and its target image (sRGB "
                    ".png/.jpg decoded to linear; float .exr/.tif/.npy linear); repeat for "
                    "several views or lighting conditions")
+    f.add_argument("--target", action="append", type=Path, default=None, metavar="IMAGE",
+                   help="a target image of the mesh (--mesh, or the scene file's) seen through "
+                   "the camera (--camera, or the scene file's); repeat for several views or "
+                   "lighting conditions. Not together with --observation")
+    f.add_argument("--mesh", type=Path, default=None,
+                   help="mesh file (.obj, .ply, .stl, .glb, .gltf; world space) of the --target "
+                   "images. Default: the scene file's mesh entry")
+    f.add_argument("--camera", action="append", default=None, metavar="CAM",
+                   help=_CAMERA_HELP.replace("Default:", "Once for every --target or once per "
+                                             "--target, in order. Default:"))
+    f.add_argument("--shading", choices=SHADING_MODELS, default=None, help=_SHADING_HELP)
+    f.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=None,
+                   help=_SHADOWS_HELP + "; the visibility is recomputed as the lights move")
     f.add_argument("--lights", action="append", default=None, metavar="I,J",
                    help="light modules (indices into the scene's lights) on in each "
-                   "observation, e.g. 0,2; once per --observation, in order (default: all)")
+                   "observation, e.g. 0,2; once per --observation (or --target), in order "
+                   "(default: all)")
     f.add_argument("--mask", action="append", type=Path, default=None, metavar="IMAGE",
-                   help="mask image per observation (white = fit); the G-buffer's mask and a "
-                   "target's alpha apply anyway")
+                   help="mask image per observation (white = fit); the G-buffer's mask (a "
+                   "mesh's: the pixels that see it) and a target's alpha apply anyway")
     f.add_argument("--free", action="append", default=None, metavar="PATH",
                    help="parameter to fit, e.g. material.kd or lights[0].position (repeat); "
                    "replaces the file's free list (and drops its constraints on the others)")
@@ -286,15 +518,31 @@ def _fit(args) -> int:
     for flag, value in (("--rtol", args.rtol), ("--atol", args.atol)):
         if value is not None and not (value >= 0 and value < float("inf")):
             raise BadInput(f"{flag}: must be a finite number >= 0, got {value}")
+    if args.observation and args.target:
+        raise BadInput("--target: a fit takes G-buffer observations (--observation) or mesh "
+                       "observations (--target), not both: a mesh's lights are in its world "
+                       "space, a G-buffer's in its view space")
+    if not args.observation and not args.target:
+        raise BadInput("--observation/--target: give at least one observation: --observation "
+                       "GBUFFER TARGET, or --target IMAGE of a mesh seen through a camera")
     import jax
 
+    from . import _scenefile
+
     with jax.enable_x64(bool(args.float64)):  # the scene's leaves in the solve's precision
-        scene, spec = _read_scene(args.scene, free=True if args.free is None else args.free)
-    return run_fit(args.scene, args.observation, output=args.output, lights=args.lights,
-                   masks=args.mask, free=args.free, solver=args.solver,
+        data = _scenefile._load(args.scene)
+        scene, spec = _read_scene(args.scene, free=True if args.free is None else args.free,
+                                  data=data)
+        setup = _mesh_setup(args, args.scene, data, views=len(args.target or ()),
+                            gbuffer_flag="--observation" if args.observation else None,
+                            need="--target")
+    if setup is not None:
+        _check_kd(scene, setup, args.scene)
+    return run_fit(args.scene, args.observation or args.target, output=args.output,
+                   lights=args.lights, masks=args.mask, free=args.free, solver=args.solver,
                    max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
                    float64=args.float64, progress=not args.quiet, overwrite=args.overwrite,
-                   scene=scene, spec=spec)
+                   scene=scene, spec=spec, mesh=setup)
 
 
 def _demo(args) -> int:

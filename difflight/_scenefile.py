@@ -38,6 +38,27 @@ The schema (version 1) mirrors the constructors, so every field round-trips exac
     [constraints]                    # optional bounds for free parameters
     "material.kd" = { min = 0.0, max = 1.0 }
 
+    mesh = "bunny.ply"               # optional: a mesh file (path relative to this file), or
+    # mesh = { file = "bunny.ply", shading = "gouraud", shadows = false }
+    #   shading: the *shading model*, where the equation is evaluated: "phong" (Phong shading,
+    #   per pixel), "gouraud" (per vertex), "flat" (per face); not the specular model above.
+    #   shadows: cast shadows (Embree shadow rays; "phong" shading only). Defaults "phong", false.
+
+    [camera]                         # optional: the pinhole camera that sees the mesh
+    width = 64                       # required: the image size in pixels
+    height = 48
+    eye = [0.0, 0.5, 3.0]            # the view: eye and target (optional up, default [0, 1, 0]),
+    target = [0.0, 0.0, 0.0]         # or view_matrix (4x4, world to view), or matrix_world
+    up = [0.0, 1.0, 0.0]             # (4x4, a Blender camera object's)
+    fov_y = 0.7                      # the projection: fov_y (vertical, radians, in (0, pi)), or
+    # K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]]    (OpenCV's intrinsics, pixels), or Blender's
+    # lens = 50.0 (mm) with optional sensor_width, sensor_height (mm), sensor_fit, shift_x, shift_y
+
+Mesh and camera are world space, like the lights (:func:`difflight.shade_mesh`); the scene
+ignores them: :func:`camera_from_dict` and :func:`mesh_spec_from_dict` read them (the
+``difflight`` command does), :func:`read_scene` only validates them, and :func:`write_scene`
+writes them when given.
+
 Directional lights have ``direction`` (the way the light travels) instead of ``position``; spot
 lights have ``position``, ``direction`` (cone axis, away from the light), ``inner_angle``,
 ``outer_angle`` (half-angles, radians) and ``falloff`` (one value, or one per light).
@@ -64,11 +85,15 @@ from pathlib import Path
 
 import numpy as np
 
+from ._camera import Camera, look_at
 from ._files import _read_raw, atomic_write, srgb_decode
 from ._fog import FOG_DISTANCES, Exp2Fog, ExpFog, LinearFog
 from ._lights import AbstractLight, DirectionalLight, PointLight, SpotLight
 from ._material import Material
+from ._perspective import SENSOR_FITS, PerspectiveCamera
 from ._scene import Scene
+from ._shade_mesh import SHADING_MODELS
+from .blender import view_matrix_from_blender
 
 __all__ = [
     "SceneFileError",
@@ -79,13 +104,17 @@ __all__ = [
     "scene_from_dict",
     "fit_spec_from_dict",
     "parameter_getter",
+    "camera_from_dict",
+    "camera_to_dict",
+    "mesh_spec_from_dict",
     "SCHEMA_VERSION",
 ]
 
 SCHEMA_VERSION = 1
 
 _TOP_KEYS = ("version", "specular", "global_ambient", "material", "lights", "fog", "free",
-             "constraints", "convention", "local_viewer", "two_sided", "back_material")
+             "constraints", "convention", "local_viewer", "two_sided", "back_material", "mesh",
+             "camera")
 _MATERIAL_KEYS = ("ka", "kd", "ks", "shininess", "emissive")
 # fog type -> (class, its number keys)
 _FOGS = {"linear": (LinearFog, ("color", "near", "far")),
@@ -329,6 +358,182 @@ def _light_from_dict(ld, source, keypath: str) -> AbstractLight:
 
 
 # --------------------------------------------------------------------------------------------
+# Mesh and camera entries (world space; not part of the Scene)
+# --------------------------------------------------------------------------------------------
+
+_MESH_KEYS = ("file", "shading", "shadows")
+_CAMERA_VIEWS = ("eye", "view_matrix", "matrix_world")
+_BLENDER_KEYS = ("lens", "sensor_width", "sensor_height", "sensor_fit", "shift_x", "shift_y")
+_CAMERA_KEYS = ("width", "height", "eye", "target", "up", "view_matrix", "matrix_world",
+                "fov_y", "K") + _BLENDER_KEYS
+_CAMERA_PREFIX = re.compile(r"^(?:PerspectiveCamera|from_blender|look_at|Camera)\.(\w+): (.*)$",
+                            re.S)
+
+
+def _join(keypath: str, key: str) -> str:
+    return f"{keypath}.{key}" if keypath else key
+
+
+def mesh_spec_from_dict(value, *, base_dir=None, source: str | None = None,
+                        keypath: str = "mesh") -> dict:
+    """A scene file's ``mesh`` entry: ``{"file": Path, "shading": str | None, "shadows": bool |
+    None}`` (``None``: not given; the defaults are ``"phong"`` and no shadows).
+
+    ``value`` is a path string or a table ``{file, shading, shadows}``; a relative ``file`` is
+    resolved against ``base_dir`` (the scene file's folder). The file itself is not read here
+    (:func:`difflight.io.read_mesh` does).
+    """
+    if isinstance(value, str):
+        value = {"file": value}
+    if not isinstance(value, dict):
+        _fail(source, keypath, f"expected a mesh file path or a table {{file, shading, "
+                               f"shadows}}, got {_kind(value)}")
+    _table(value, source, keypath, _MESH_KEYS)
+    name = value.get("file")
+    if not isinstance(name, str) or not name:
+        _fail(source, _join(keypath, "file"), "expected a mesh file path (.obj, .ply, .stl, "
+                                              f".glb, .gltf), got {_kind(name)}")
+    path = Path(name)
+    if not path.is_absolute() and base_dir is not None:
+        path = Path(base_dir) / path
+    shading = value.get("shading")
+    if shading is not None and shading not in SHADING_MODELS:
+        _fail(source, _join(keypath, "shading"),
+              f"expected \"phong\", \"gouraud\" or \"flat\" (the shading model: where the "
+              f"equation is evaluated; the specular model is the top-level specular), got "
+              f"{shading!r}")
+    shadows = value.get("shadows")
+    if shadows is not None and not isinstance(shadows, bool):
+        _fail(source, _join(keypath, "shadows"), f"expected true or false, got {_kind(shadows)}")
+    if shadows and shading not in (None, "phong"):
+        _fail(source, _join(keypath, "shadows"), f"shadows need shading = \"phong\" (the "
+                                                  f"visibility is per pixel), got {shading!r}")
+    return {"file": path, "shading": shading, "shadows": shadows}
+
+
+def _pixels(data: dict, key: str, source, keypath: str) -> int:
+    if key not in data:
+        _fail(source, _join(keypath, key), "missing (the image size in pixels)")
+    v = data[key]
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        _fail(source, _join(keypath, key), f"expected an integer >= 1 (pixels), got {v!r}")
+    return v
+
+
+def _camera_view(data: dict, source, keypath: str) -> Camera:
+    given = [k for k in _CAMERA_VIEWS if k in data]
+    if len(given) != 1:
+        _fail(source, keypath, "give the view as one of: eye and target (optional up), "
+              "view_matrix (4x4, world to view), matrix_world (4x4, a Blender camera "
+              f"object's); got {' and '.join(given) if given else 'none'}")
+    for key in ("target", "up"):
+        if key in data and given != ["eye"]:
+            _fail(source, _join(keypath, key), "only with eye")
+    if given == ["eye"]:
+        if "target" not in data:
+            _fail(source, _join(keypath, "target"), "missing (the point the eye looks at)")
+        args = [_numbers(data[k], source, _join(keypath, k)) for k in ("eye", "target")]
+        up = _numbers(data.get("up", [0.0, 1.0, 0.0]), source, _join(keypath, "up"))
+        return look_at(*args, up)
+    key = given[0]
+    m = _numbers(data[key], source, _join(keypath, key))
+    if m.shape != (4, 4):
+        _fail(source, _join(keypath, key), f"expected a 4x4 matrix, got shape {m.shape}")
+    if key == "matrix_world":
+        try:
+            m = np.array(view_matrix_from_blender(m.tolist()))
+        except ValueError as e:
+            _fail(source, _join(keypath, key), str(e).split(": ", 1)[-1])
+    return Camera(m)
+
+
+def _projection(data: dict, source, keypath: str) -> str:
+    given = [k for k in ("fov_y", "K", "lens") if k in data]
+    if len(given) != 1:
+        _fail(source, keypath, "give the projection as one of: fov_y (vertical field of view, "
+              "radians), K (3x3 intrinsics, pixels), lens (Blender's, mm, with optional "
+              f"sensor_width, sensor_height, sensor_fit, shift_x, shift_y); got "
+              f"{' and '.join(given) if given else 'none'}")
+    if given != ["lens"]:
+        for key in _BLENDER_KEYS[1:]:
+            if key in data:
+                _fail(source, _join(keypath, key), "only with lens (Blender's camera)")
+    return given[0]
+
+
+def camera_from_dict(data, *, source: str | None = None,
+                     keypath: str = "camera") -> PerspectiveCamera:
+    """A :class:`PerspectiveCamera` from a scene file's ``camera`` table (module docstring).
+
+    ``width`` and ``height`` (pixels) are required; the view is ``eye`` + ``target`` (+ ``up``,
+    :func:`difflight.look_at`), ``view_matrix`` (world to view) or ``matrix_world`` (a Blender
+    camera object's, :func:`difflight.blender.view_matrix_from_blender`); the projection is
+    ``fov_y`` (radians), ``K`` (:meth:`PerspectiveCamera.from_intrinsics`) or ``lens`` and the
+    other Blender settings (:meth:`PerspectiveCamera.from_blender`). Errors name the key path
+    (``camera.fov_y: expected an angle in (0, pi) radians, got 0.0``).
+    """
+    _table(data, source, keypath, _CAMERA_KEYS)
+    width, height = (_pixels(data, k, source, keypath) for k in ("width", "height"))
+    projection = _projection(data, source, keypath)
+    try:
+        view = _camera_view(data, source, keypath)
+        if projection == "fov_y":
+            return PerspectiveCamera(view, width, height,
+                                     _numbers(data["fov_y"], source, _join(keypath, "fov_y")))
+        if projection == "K":
+            return PerspectiveCamera.from_intrinsics(
+                view, _numbers(data["K"], source, _join(keypath, "K")), width, height)
+        fit = data.get("sensor_fit", "AUTO")
+        if fit not in SENSOR_FITS:
+            _fail(source, _join(keypath, "sensor_fit"), f"expected one of {SENSOR_FITS}, got "
+                                                        f"{fit!r}")
+        numbers = {k: _numbers(data[k], source, _join(keypath, k))
+                   for k in _BLENDER_KEYS if k in data and k != "sensor_fit"}
+        for k, v in numbers.items():
+            if v.ndim != 0:
+                _fail(source, _join(keypath, k), f"expected a number, got shape {v.shape}")
+        numbers = {k: float(v) for k, v in numbers.items()}
+        return PerspectiveCamera.from_blender(view, width=width, height=height, sensor_fit=fit,
+                                              **numbers)
+    except SceneFileError:
+        raise
+    except (ValueError, TypeError) as e:
+        m = _CAMERA_PREFIX.match(str(e))
+        if m:
+            _fail(source, _join(keypath, m[1]), m[2])
+        _fail(source, keypath, str(e))
+
+
+def camera_to_dict(camera) -> dict:
+    """A ``camera`` table of ``camera`` (a :class:`PerspectiveCamera`, written as its
+    ``view_matrix`` and ``K``, exactly), or of a table as :func:`camera_from_dict` takes it
+    (validated, written with its own keys: a user's ``eye``/``fov_y`` stay readable)."""
+    if isinstance(camera, PerspectiveCamera):
+        return {"width": camera.width, "height": camera.height,
+                "view_matrix": _exact(np.asarray(camera.view.view_matrix)),
+                "K": _exact(np.asarray(camera.K))}
+    if not isinstance(camera, dict):
+        raise TypeError(f"camera_to_dict.camera: expected a PerspectiveCamera or a camera "
+                        f"table, got {type(camera).__name__}")
+    camera_from_dict(camera, source="camera_to_dict", keypath="camera")
+    return {k: v if isinstance(v, (str, int)) else _exact(_numbers(v, None, k))
+            for k, v in camera.items()}
+
+
+def _mesh_to_dict(mesh) -> str | dict:
+    """A ``mesh`` entry: a path (str / Path, written as given) or ``{file, shading, shadows}``
+    (``None`` values dropped; only ``file`` left: written as the bare path)."""
+    if isinstance(mesh, (str, Path)):
+        mesh = {"file": mesh}
+    if not isinstance(mesh, dict):
+        raise TypeError(f"write_scene.mesh: expected a path or a table {{file, shading, "
+                        f"shadows}}, got {type(mesh).__name__}")
+    out = {k: (str(v) if k == "file" else v) for k, v in mesh.items() if v is not None}
+    mesh_spec_from_dict(out, source="write_scene", keypath="mesh")
+    return out["file"] if list(out) == ["file"] else out
+
+
+# --------------------------------------------------------------------------------------------
 # Scene -> dict
 # --------------------------------------------------------------------------------------------
 
@@ -392,13 +597,15 @@ def _fog_to_dict(fog) -> dict:
     return out
 
 
-def scene_to_dict(scene: Scene, *, fit: dict | None = None, map_writer=None) -> dict:
+def scene_to_dict(scene: Scene, *, fit: dict | None = None, map_writer=None, camera=None,
+                  mesh=None) -> dict:
     """The schema's dict of ``scene`` (JSON/TOML-ready: numbers, lists, strings, dicts).
 
     Per-pixel material maps (ndim >= 2) are inlined as nested lists, unless ``map_writer`` is
     given: then ``map_writer(field, array)`` must store the array and return the path string
     written as ``{"file": path}``. ``fit`` (``{"free": [...], "constraints": {...}}``, as from
-    :func:`read_fit_spec`) adds those keys.
+    :func:`read_fit_spec`) adds those keys; ``camera`` (:func:`camera_to_dict`) and ``mesh``
+    (a path, written as given, or ``{file, shading, shadows}``) add theirs.
     """
     if not isinstance(scene, Scene):
         raise TypeError(f"scene_to_dict.scene: expected a Scene, got {type(scene).__name__}")
@@ -438,6 +645,10 @@ def scene_to_dict(scene: Scene, *, fit: dict | None = None, map_writer=None) -> 
             out["constraints"] = {p: {k: (b.tolist() if isinstance(b, np.ndarray) else b)
                                       for k, b in c.items()}
                                   for p, c in spec["constraints"].items()}
+    if mesh is not None:
+        out["mesh"] = _mesh_to_dict(mesh)
+    if camera is not None:
+        out["camera"] = camera_to_dict(camera)
     return out
 
 
@@ -632,12 +843,17 @@ def read_scene(path) -> Scene:
     """Read a ``.json`` or ``.toml`` scene file (schema in this module's docstring).
 
     The fit section (``free``, ``constraints``) is validated too; read it with
-    :func:`read_fit_spec`.
+    :func:`read_fit_spec`. So are the ``mesh`` and ``camera`` entries (the mesh file is not
+    read); read them with :func:`mesh_spec_from_dict` and :func:`camera_from_dict`.
     """
     path = Path(path)
     data = _load(path)
     scene = scene_from_dict(data, base_dir=path.parent, source=str(path))
     fit_spec_from_dict(data, scene, source=str(path))
+    if "mesh" in data:
+        mesh_spec_from_dict(data["mesh"], base_dir=path.parent, source=str(path))
+    if "camera" in data:
+        camera_from_dict(data["camera"], source=str(path))
     return scene
 
 
@@ -655,8 +871,10 @@ def read_fit_spec(path) -> dict:
     return fit_spec_from_dict(data, scene, source=str(path))
 
 
-def write_scene(path, scene: Scene, *, fit: dict | None = None, overwrite: bool = False) -> None:
-    """Write ``scene`` (and optionally ``fit``) as ``.json`` or ``.toml``; atomic.
+def write_scene(path, scene: Scene, *, fit: dict | None = None, camera=None, mesh=None,
+                overwrite: bool = False) -> None:
+    """Write ``scene`` (and optionally ``fit``, ``camera``, ``mesh``: see :func:`scene_to_dict`)
+    as ``.json`` or ``.toml``; atomic. A relative ``mesh`` path is relative to ``path``'s folder.
 
     Per-pixel material maps are written beside it as ``<stem>.<field>.npy`` and referenced by
     relative path. Refuses to replace any existing file unless ``overwrite``.
@@ -674,7 +892,7 @@ def write_scene(path, scene: Scene, *, fit: dict | None = None, overwrite: bool 
         maps[path.parent / name] = array
         return name
 
-    data = scene_to_dict(scene, fit=fit, map_writer=map_writer)
+    data = scene_to_dict(scene, fit=fit, map_writer=map_writer, camera=camera, mesh=mesh)
     if not overwrite:
         for target in maps:
             if target.exists():

@@ -291,7 +291,8 @@ def test_negative_shininess(tmp_path, ext):
      r"lights\[2\]\.inner_angle: must be <= outer_angle"),
     (lambda d: d["lights"][0].update(colour=1.0),
      r"lights\[0\]\.colour: unknown key \(expected one of: type, position, ambient"),
-    (lambda d: d.update(camera=[0, 0, 0]), r"camera: unknown key"),
+    (lambda d: d.update(eye=[0, 0, 0]), r"eye: unknown key"),  # camera is a key (issue 18)
+    (lambda d: d.update(camera=[0, 0, 0]), r"camera: expected a table/object, got a list"),
     (lambda d: d["material"].pop("kd"), r"material\.kd: missing \(give a value, or \"albedo\""),
     (lambda d: d["lights"][1].pop("direction"),
      r"lights\[1\]\.direction: missing \(required for a directional light\)"),
