@@ -292,8 +292,11 @@ def _mesh_setup(args, scene_path: Path | None, data: dict | None, *, gbuffer_fla
     shadows = args.shadows if args.shadows is not None else bool(
         (file_mesh or {}).get("shadows"))
     if shadows and shading != "phong":
-        raise BadInput(f"--shadows: shadows need --shading phong (the visibility is per pixel), "
-                       f"got {shading}")
+        if args.shadows:
+            raise BadInput(f"--shadows: shadows need --shading phong (the visibility is per "
+                           f"pixel), got {shading}")
+        raise BadInput(f"{scene_path}: mesh.shadows: shadows need phong shading (the visibility "
+                       f"is per pixel), got --shading {shading}; add --no-shadows")
     for camera, _ in pairs:
         _check_memory(camera.height, camera.width, "--camera")
     mesh = _read_mesh(path, mesh_where)
@@ -326,14 +329,14 @@ def _lights_to_world(scene, view):
     return dl.Camera(inverse).transform(scene)
 
 
-def shade_setup(scene, setup: MeshSetup, view: int = 0, *, fragments=None):
-    """``dl.shade_mesh`` of the setup's mesh through its ``view``-th camera, as NumPy."""
+def _shade_setup(scene, setup: MeshSetup):
+    """``dl.shade_mesh`` of the setup's mesh through its (first) camera, as NumPy (H, W, 3)."""
     import numpy as np
 
     import difflight as dl
 
-    camera = setup.cameras[view]
-    fragments = dl.rasterize(setup.mesh, camera) if fragments is None else fragments
+    camera = setup.cameras[0]
+    fragments = dl.rasterize(setup.mesh, camera)
     if not np.any(np.asarray(fragments.mask)):
         print(f"note: --camera: the mesh {setup.path} covers no pixel (the image is background); "
               "check the camera's view", file=sys.stderr)
@@ -409,7 +412,7 @@ def _render(args) -> int:
     _check_render_args(args)
     scene, gbuffer, setup = _render_inputs(args)
     if setup is not None:
-        image = shade_setup(scene, setup)
+        image = _shade_setup(scene, setup)
     else:
         # read_gbuffer has refused NaN/Inf inside the mask, so "mask" changes no value; unlike
         # "raise" it compiles without a host callback, which JAX's persistent cache can store.

@@ -143,7 +143,8 @@ def test_flags_override_the_scene_files_entries(files, tmp_path, capsys):
     expect = _reference(_scene(), files / "mesh.ply", _camera(), "flat")
     np.testing.assert_array_equal(np.load(tmp_path / "b.npy"), expect)
     assert run("--shading", "flat", "-o", str(tmp_path / "c.npy")) == 2  # the file's shadows
-    assert "--shadows: shadows need --shading phong" in capsys.readouterr().err
+    assert ("s.toml: mesh.shadows: shadows need phong shading (the visibility is per pixel), "
+            "got --shading flat; add --no-shadows") in capsys.readouterr().err
     g = tmp_path / "g.npz"
     np.savez(g, normal=np.tile([0.0, 0.0, 1.0], (6, 8, 1)),
              position=np.tile([0.0, 0.0, -3.0], (6, 8, 1)))
