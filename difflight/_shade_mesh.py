@@ -16,6 +16,7 @@ from __future__ import annotations
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -34,7 +35,8 @@ from ._raster import (
     _table,
 )
 from ._scene import Scene
-from ._shade import shade
+from ._checks import is_concrete
+from ._shade import check_scene, check_visibility, shade
 from ._visibility import visibility as trace_visibility
 
 __all__ = ["shade_mesh", "SHADING_MODELS", "vertex_gbuffer", "face_gbuffer"]
@@ -174,8 +176,17 @@ def shade_mesh(
                          f"per pixel), got shading={shading!r}")
     if shadows:
         visibility = trace_visibility(mesh, scene, fragments, camera)
+    # Concrete values are checked here, on the host, as shade checks them; the program then
+    # needs no check of its own, and with nonfinite="mask" it has no host callback, so JAX's
+    # persistent compilation cache keeps it (the CLI's second render --mesh compiles nothing).
+    validate = not all(is_concrete(x) for x in jax.tree.leaves((scene, mesh, camera)))
+    if not validate:
+        check_scene(scene)
+    if visibility is not None:  # its values too, on the host where concrete
+        visibility = check_visibility(visibility, scene, fragments.shape)
     try:
-        return _shade_mesh(scene, mesh, fragments, camera, shading, nonfinite, visibility)
+        return _shade_mesh(scene, mesh, fragments, camera, shading, nonfinite, visibility,
+                           validate)
     except eqx.EquinoxRuntimeError as err:
         raise ValueError("shade_mesh: NaN or Inf in the mesh's view (vertices, normals or "
                          "colours); pass nonfinite='mask' to treat such samples as masked"
@@ -183,13 +194,14 @@ def shade_mesh(
 
 
 def _shade_mesh_impl(scene: Scene, mesh: Mesh, fragments: Fragments, camera: PerspectiveCamera,
-                     shading: str, nonfinite: str, visibility=None) -> Array:
+                     shading: str, nonfinite: str, visibility=None, validate: bool = True
+                     ) -> Array:
     view_scene = camera.view.transform(scene)
     pf = _pixel_faces(camera.view.point(mesh.vertices), mesh.faces, fragments, camera)
     if shading == "flat":
         lit = _resolved_material(view_scene, mesh, lambda x: _face_mean(x, mesh),
                                  lambda: _face_mean(mesh.uv, mesh), shading)
-        colours = shade(lit, face_gbuffer(mesh, camera), nonfinite=nonfinite)
+        colours = shade(lit, face_gbuffer(mesh, camera), nonfinite=nonfinite, validate=validate)
         # Times |n|, then _table's division by |n|: one rounding; without it XLA fused the
         # face lighting into the per-pixel gather (468 ms instead of 2 ms, 320 faces, 512^2).
         table = _table(pf, colours * pf.scale[:, None])
@@ -202,9 +214,10 @@ def _shade_mesh_impl(scene: Scene, mesh: Mesh, fragments: Fragments, camera: Per
     if shading == "phong":
         lit = _resolved_material(view_scene, mesh, at_pixels, lambda: at_pixels(mesh.uv), shading)
         return shade(lit, _gbuffer(mesh, pf, camera, fragments.mask), visibility=visibility,
-                     nonfinite=nonfinite)
+                     nonfinite=nonfinite, validate=validate)
     lit = _resolved_material(view_scene, mesh, lambda x: x, lambda: mesh.uv, shading)
-    image = at_pixels(shade(lit, vertex_gbuffer(mesh, camera), nonfinite=nonfinite))
+    image = at_pixels(shade(lit, vertex_gbuffer(mesh, camera), nonfinite=nonfinite,
+                            validate=validate))
     return jnp.where(fragments.mask[..., None], image, _background(scene, image))
 
 

@@ -586,6 +586,32 @@ def test_bad_meshes_and_cameras_raise_naming_the_argument(tmp_path):
         dl.shade(eqx_set_kd(scene, dl.Texture(np.ones((2, 2, 3)))), dl.scenes.sphere_on_plane(4, 4))
 
 
+def test_shade_mesh_checks_concrete_values_on_the_host_so_its_program_has_no_callback():
+    """Concrete scenes and visibilities are checked before the program (errors naming the
+    field), which then has no host callback, the kind JAX's persistent compilation cache
+    refuses; traced ones keep the in-program check."""
+    from difflight import _shade_mesh
+
+    mesh, cam = icosphere(1), camera()
+    frags, scene = dl.rasterize(mesh, cam), dl.scenes.demo_scene()
+
+    def jaxpr(validate):
+        return str(jax.make_jaxpr(lambda s, m: _shade_mesh._shade_mesh_impl(
+            s, m, frags, cam, "phong", "mask", None, validate))(scene, mesh))
+
+    assert "callback" not in jaxpr(False) and "callback" in jaxpr(True)
+    bad = eqx.tree_at(lambda s: s.lights[0].diffuse, scene, -scene.lights[0].diffuse)
+    with pytest.raises(ValueError, match=r"diffuse"):
+        dl.shade_mesh(bad, mesh, frags, cam, nonfinite="mask")
+    vis = [np.ones((light.count,) + frags.shape) for light in scene.lights]
+    vis[1][0, 2, 3] = np.nan
+    with pytest.raises(ValueError, match=r"visibility\[1\].*NaN"):
+        dl.shade_mesh(scene, mesh, frags, cam, visibility=tuple(vis))
+    vis[1][0, 2, 3] = 1.5
+    with pytest.raises(ValueError, match=r"visibility\[1\].*1\.5"):
+        dl.shade_mesh(scene, mesh, frags, cam, visibility=tuple(vis))
+
+
 def test_bad_mesh_files_raise_naming_the_file(tmp_path):
     garbage = tmp_path / "garbage.glb"
     garbage.write_bytes(b"this is not a mesh")
