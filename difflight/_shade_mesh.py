@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._checks import is_concrete
 from ._compile import top_level_jit
 from ._gbuffer import GBuffer
 from ._mesh import Mesh, Texture, check_mesh
@@ -35,7 +36,6 @@ from ._raster import (
     _table,
 )
 from ._scene import Scene
-from ._checks import is_concrete
 from ._shade import check_scene, check_visibility, shade
 from ._visibility import visibility as trace_visibility
 
