@@ -32,6 +32,8 @@ from ._shade_mesh import SHADING_MODELS as SHADING_MODELS
 from ._shade_mesh import face_gbuffer as face_gbuffer
 from ._shade_mesh import shade_mesh as shade_mesh
 from ._shade_mesh import vertex_gbuffer as vertex_gbuffer
+from ._visibility import face_samples as face_samples
 from ._visibility import visibility as visibility
+from ._visibility import visibility_at as visibility_at
 
 __version__ = "0.1.0"

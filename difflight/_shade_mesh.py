@@ -9,6 +9,11 @@ Every variant calls :func:`difflight.shade` on a G-buffer in view space (the lig
 there with the camera): Phong shading on the interpolated (H, W) G-buffer, Gouraud on a (V,)
 G-buffer of the vertices, flat on an (F,) G-buffer of the face centroids. So Gouraud and flat
 cost what ``shade`` costs on V or F samples, plus a gather per pixel.
+
+Shadows (``shadows=True`` or ``visibility=``) belong where the equation runs: per pixel for
+Phong, per vertex for Gouraud (blended across each face like the colours, so a shadow edge is
+blurred over the faces it crosses, as Gouraud blurs highlights), per face for flat
+(:func:`difflight.visibility`'s ``shading=``).
 """
 
 from __future__ import annotations
@@ -34,12 +39,13 @@ from ._raster import (
     _table,
 )
 from ._scene import Scene
-from ._shade import shade
+from ._shade import check_visibility, shade
 from ._visibility import visibility as trace_visibility
 
 __all__ = ["shade_mesh", "SHADING_MODELS", "vertex_gbuffer", "face_gbuffer"]
 
 SHADING_MODELS = ("phong", "gouraud", "flat")
+SAMPLE_NAMES = {"phong": "pixel", "gouraud": "vertex", "flat": "face"}
 
 _FIELDS = ("ka", "kd", "ks", "shininess", "emissive")
 
@@ -141,11 +147,17 @@ def shade_mesh(
               geometric normal, oriented like its vertex normals (per-vertex fields and uv
               averaged over the face's corners).
         shadows: cast shadows: ``visibility = difflight.visibility(mesh, scene, fragments,
-            camera)`` (Embree shadow rays from every pixel to every light; not differentiated,
-            so gradients ignore shadow boundaries). ``"phong"`` only: the visibility is per
-            pixel.
+            camera, shading=shading)`` (Embree shadow rays to every light; not differentiated,
+            so gradients ignore shadow boundaries), from where the equation is evaluated:
+            every pixel (``"phong"``), every vertex, offset along its normal (``"gouraud"``),
+            every face centroid, offset along its geometric normal (``"flat"``). Gouraud's
+            shadows are interpolated across the faces with the colours, so a shadow edge is
+            blurred over the faces it crosses (as Gouraud blurs highlights); flat's are one
+            value per face.
         visibility: a given visibility instead (as :func:`difflight.shade` takes it: one
-            ``(N_i, H, W)`` array or ``None`` per light module); ``"phong"`` only.
+            array or ``None`` per light module, of shape ``(N_i, H, W)`` for ``"phong"``,
+            ``(N_i, V)`` for ``"gouraud"`` (per vertex), ``(N_i, F)`` for ``"flat"`` (per
+            face)).
         nonfinite: passed to :func:`difflight.shade`.
 
     Returns:
@@ -169,11 +181,16 @@ def shade_mesh(
         raise TypeError(f"shade_mesh.shadows: expected True or False, got {shadows!r}")
     if shadows and visibility is not None:
         raise ValueError("shade_mesh: pass shadows=True or a visibility, not both")
-    if (shadows or visibility is not None) and shading != "phong":
-        raise ValueError(f"shade_mesh.shadows: shadows need shading='phong' (the visibility is "
-                         f"per pixel), got shading={shading!r}")
     if shadows:
-        visibility = trace_visibility(mesh, scene, fragments, camera)
+        visibility = trace_visibility(mesh, scene, fragments, camera, shading=shading)
+    elif visibility is not None:
+        samples = {"phong": fragments.shape, "gouraud": (mesh.vertex_count,),
+                   "flat": (mesh.face_count,)}[shading]
+        try:
+            visibility = check_visibility(visibility, scene, samples)
+        except (TypeError, ValueError) as err:
+            raise type(err)(f"shade_mesh.{err} (shading={shading!r}: one value per "
+                            f"{SAMPLE_NAMES[shading]})") from None
     try:
         return _shade_mesh(scene, mesh, fragments, camera, shading, nonfinite, visibility)
     except eqx.EquinoxRuntimeError as err:
@@ -189,7 +206,8 @@ def _shade_mesh_impl(scene: Scene, mesh: Mesh, fragments: Fragments, camera: Per
     if shading == "flat":
         lit = _resolved_material(view_scene, mesh, lambda x: _face_mean(x, mesh),
                                  lambda: _face_mean(mesh.uv, mesh), shading)
-        colours = shade(lit, face_gbuffer(mesh, camera), nonfinite=nonfinite)
+        colours = shade(lit, face_gbuffer(mesh, camera), visibility=visibility,
+                        nonfinite=nonfinite)
         # Times |n|, then _table's division by |n|: one rounding; without it XLA fused the
         # face lighting into the per-pixel gather (468 ms instead of 2 ms, 320 faces, 512^2).
         table = _table(pf, colours * pf.scale[:, None])
@@ -204,7 +222,8 @@ def _shade_mesh_impl(scene: Scene, mesh: Mesh, fragments: Fragments, camera: Per
         return shade(lit, _gbuffer(mesh, pf, camera, fragments.mask), visibility=visibility,
                      nonfinite=nonfinite)
     lit = _resolved_material(view_scene, mesh, lambda x: x, lambda: mesh.uv, shading)
-    image = at_pixels(shade(lit, vertex_gbuffer(mesh, camera), nonfinite=nonfinite))
+    image = at_pixels(shade(lit, vertex_gbuffer(mesh, camera), visibility=visibility,
+                            nonfinite=nonfinite))
     return jnp.where(fragments.mask[..., None], image, _background(scene, image))
 
 

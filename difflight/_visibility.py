@@ -3,10 +3,14 @@
 ``visibility`` casts one ray from every sample of :func:`difflight.rasterize`'s fragments (the
 surface point :func:`difflight.interpolate` gives: the point of the visible face on the pixel's
 ray) towards every light of the scene and asks Intel Embree (``embreex``, occlusion queries)
-whether any triangle of the mesh lies on the way. ``V = 1``: the light reaches the sample;
-``V = 0``: something blocks it. Like ``rasterize`` this is a discrete function of the geometry
-and the light positions, computed on the host and not differentiated (a gradient taken with
-``V`` held fixed ignores the shadow boundaries).
+whether any triangle of the mesh lies on the way. ``visibility(..., shading="gouraud" |
+"flat")`` and :func:`visibility_at` cast the same rays from other samples, the points where
+:func:`difflight.shade_mesh` evaluates the equation: the vertices (offset along the vertex
+normal) and the face centroids (offset along the oriented geometric normal); all three share
+one loop (``_trace``: chunks, threads, the cached Embree scene, epsilon and culling).
+``V = 1``: the light reaches the sample; ``V = 0``: something blocks it. Like ``rasterize``
+this is a discrete function of the geometry and the light positions, computed on the host and
+not differentiated (a gradient taken with ``V`` held fixed ignores the shadow boundaries).
 
 Conventions
     Everything is traced in the **world space** the mesh and ``scene.lights`` are given in (the
@@ -80,7 +84,8 @@ from ._raster import Fragments, _check_camera, _check_fragments, resolve_backend
 from ._scene import Scene
 from ._shade import check_visibility as check_visibility
 
-__all__ = ["visibility", "check_visibility", "default_epsilon", "BACKENDS"]
+__all__ = ["visibility", "visibility_at", "face_samples", "check_visibility", "default_epsilon",
+           "BACKENDS"]
 
 try:  # Embree through embreex, as in _raster.
     from embreex import rtcore_scene as _embree_scene
@@ -413,49 +418,192 @@ def _numpy_tracer(geometry: _Geometry, chunk: int = 1 << 20):
 CHUNK = 1 << 14  # samples per work item: its planes (64 KiB each) stay in the CPU's cache
 
 
-def visibility(mesh: Mesh, scene: Scene, fragments: Fragments, camera: PerspectiveCamera, *,
+def _trace(geometry: _Geometry, lights: list[_Light], count: int, samples, epsilon: float,
+           cull: bool, backend: str) -> np.ndarray:
+    """The one ray-casting loop: ``V`` (L, count) bool of ``count`` samples for the flattened
+    ``lights``; ``samples(start, stop)`` gives the :class:`_Samples` of samples
+    ``start:stop``. Chunks of :data:`CHUNK` samples, with Embree in one thread per core."""
+    v = np.ones((len(lights), count), bool)
+    if not lights or not count:
+        return v
+    tracer = (_embree_tracer if backend == "embree" else _numpy_tracer)(geometry)
+
+    def work(start: int) -> None:
+        stop = min(start + CHUNK, count)
+        s = samples(start, stop)
+        for k, light in enumerate(lights):
+            r = _light_rays(s, light, epsilon, cull)
+            v[k, start:stop] = np.where(r.traced, ~tracer(r.origin, r.direction, r.far), r.fixed)
+
+    starts = range(0, count, CHUNK)
+    # Threads for Embree; the NumPy backend's matrix products are threaded by BLAS already.
+    threads = min(len(starts), os.cpu_count() or 1) if backend == "embree" else 1
+    if threads > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(work, starts))
+    else:
+        for start in starts:
+            work(start)
+    return v
+
+
+def _per_module(v: np.ndarray, lights: list[list[_Light]], shape: tuple[int, ...]
+                ) -> tuple[Array, ...]:
+    """(L, S) -> one (N_i, *shape) array per light module."""
+    out, k = [], 0
+    for module in lights:
+        out.append(jax.device_put(v[k:k + len(module)].reshape((len(module),) + shape)))
+        k += len(module)
+    return tuple(out)
+
+
+def _check_common(mesh: Mesh, scene: Scene, cull, backend: str, caller: str) -> str:
+    """The checks every entry point shares (called by the entry point itself, so that the
+    fallback warning points at its caller); returns the resolved backend."""
+    check_mesh(mesh)
+    if not isinstance(scene, Scene):
+        raise TypeError(f"{caller}.scene: expected a difflight.Scene, got "
+                        f"{type(scene).__name__}")
+    if not isinstance(cull, bool):
+        raise TypeError(f"{caller}.cull: expected True or False, got {type(cull).__name__}")
+    return resolve_backend(backend, caller, "shadow rays, which are O(rays x faces)",
+                           _embree_scene is not None)
+
+
+def _setup(mesh: Mesh, scene: Scene, epsilon):
+    """The mesh's (cached) geometry, the lights per module and epsilon."""
+    epsilon = _check_epsilon(epsilon, mesh)
+    geometry = _geometry(_host(mesh.vertices, "mesh.vertices"), mesh.faces,
+                         _host(mesh.normals, "mesh.normals"))
+    return geometry, _lights(scene, geometry.centre), epsilon
+
+
+def face_samples(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
+    """Flat shading's samples in world space, float64: the face centroids (F, 3) and the unit
+    geometric normals (F, 3), ``(p1 - p0) x (p2 - p0)`` flipped where it points away from the
+    sum of the face's vertex normals (as :func:`difflight.face_gbuffer` orients them)."""
+    check_mesh(mesh)
+    v = _host(mesh.vertices, "mesh.vertices")
+    p = v[mesh.faces]
+    n = _unit_rows(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]))
+    smooth = _host(mesh.normals, "mesh.normals")[mesh.faces].sum(axis=1)
+    n = np.where((np.einsum("fi,fi->f", n, smooth) < 0)[:, None], -n, n)
+    return p.mean(axis=1), n
+
+
+def _check_points(points, normals) -> tuple[np.ndarray, np.ndarray]:
+    p = _host(points, "visibility_at.points")
+    n = _host(normals, "visibility_at.normals")
+    if p.ndim < 1 or p.shape[-1] != 3:
+        raise ValueError(f"visibility_at.points: expected shape (..., 3), got {p.shape}")
+    if n.shape != p.shape:
+        raise ValueError(f"visibility_at.normals: expected the points' shape {p.shape}, got "
+                         f"{n.shape}")
+    for name, a in (("points", p), ("normals", n)):
+        if not np.all(np.isfinite(a)):
+            bad = int((~np.isfinite(a)).any(-1).sum())
+            raise ValueError(f"visibility_at.{name}: NaN or Inf in {bad} sample(s)")
+    return p, n
+
+
+def visibility_at(mesh: Mesh, scene: Scene, points: Float[Array, "*s 3"],
+                  normals: Float[Array, "*s 3"], *, epsilon: float | None = None,
+                  backend: str = "auto", cull: bool = True) -> tuple[Array, ...]:
+    """Per-light visibility ``V`` of arbitrary samples on (or near) the mesh, by shadow rays.
+
+    The same rays as :func:`visibility` (module doc), from given points with given normals, in
+    the world space of the mesh and ``scene.lights``: each ray starts at
+    ``p + epsilon sign(n . L) n`` (``n`` the unit normal given with the point, which here is both
+    the offset's direction and the normal the culling tests, ``N . L < -1e-6``: ``V = 0``; a
+    zero normal gets no offset and is traced). Gouraud shading's samples are the vertices with
+    their normals (``mesh.vertices, mesh.normals``), flat shading's the face centroids with their
+    oriented geometric normals (:func:`face_samples`).
+
+    Args:
+        mesh: the occluders (concrete, world space).
+        scene: its ``lights`` are traced.
+        points, normals: (..., 3) world-space sample points and their normals (any length;
+            normalised here), concrete and finite.
+        epsilon, backend, cull: as for :func:`visibility`.
+
+    Returns:
+        One bool array per light module, shape (N_i, ...) (the points' leading shape).
+    """
+    backend = _check_common(mesh, scene, cull, backend, "visibility_at")
+    geometry, lights, epsilon = _setup(mesh, scene, epsilon)
+    p, n = _check_points(points, normals)
+    shape = p.shape[:-1]
+    point = np.ascontiguousarray((p.reshape(-1, 3) - geometry.centre).T, np.float32)
+    normal = _unit_planes(np.ascontiguousarray(n.reshape(-1, 3).T, np.float32))
+
+    def samples(start: int, stop: int) -> _Samples:
+        nrm = normal[:, start:stop]
+        return _Samples(point[:, start:stop], nrm, nrm)
+
+    flat = [light for module in lights for light in module]
+    return _per_module(_trace(geometry, flat, point.shape[1], samples, epsilon, cull, backend),
+                       lights, shape)
+
+
+SAMPLES = {"phong": "pixels", "gouraud": "vertices", "flat": "face centroids"}
+
+
+def visibility(mesh: Mesh, scene: Scene, fragments: Fragments | None = None,
+               camera: PerspectiveCamera | None = None, *, shading: str = "phong",
                epsilon: float | None = None, backend: str = "auto", cull: bool = True
-               ) -> tuple[Float[Array, "n H W"], ...]:
-    """Per-light visibility ``V`` of each rasterized sample, by shadow rays (module doc).
+               ) -> tuple[Float[Array, "n *s"], ...]:
+    """Per-light visibility ``V`` of each sample of a shading model, by shadow rays (module doc).
 
     Args:
         mesh: the :class:`Mesh` in world coordinates (concrete: this runs on the host); it is
             both what the fragments see and what casts the shadows.
         scene: its ``lights`` (world space, like the mesh) are traced; nothing else is read.
-        fragments: :func:`difflight.rasterize` of ``mesh`` through ``camera``.
-        camera: the :class:`PerspectiveCamera` of the fragments (their pixels' rays).
-        epsilon: the ray origins' offset along the geometric normal, in world units, finite
-            and ``>= 0``; ``None``: ``1e-4`` of the mesh's bounding-box diagonal
+        fragments: :func:`difflight.rasterize` of ``mesh`` through ``camera`` (``"phong"``;
+            unused otherwise).
+        camera: the :class:`PerspectiveCamera` of the fragments (their pixels' rays;
+            ``"phong"``; unused otherwise).
+        shading: where :func:`difflight.shade_mesh` evaluates the equation, so where its
+            visibility belongs: ``"phong"``: the rasterized pixels (the point of the visible
+            face on the pixel's ray, offset along the face's geometric normal); ``"gouraud"``:
+            the vertices (offset along the vertex normal: :func:`visibility_at` of
+            ``mesh.vertices, mesh.normals``); ``"flat"``: the face centroids with their
+            oriented geometric normals (:func:`face_samples`). Gouraud's shadows are then
+            interpolated across the faces like its colours: blurred over a face, as Gouraud
+            blurs highlights (a shadow edge inside a face is a ramp between its vertices).
+        epsilon: the ray origins' offset along the normal, in world units, finite and
+            ``>= 0``; ``None``: ``1e-4`` of the mesh's bounding-box diagonal
             (:func:`default_epsilon`; the module doc says why).
         backend: ``"embree"``, ``"numpy"`` or ``"auto"`` (module doc).
-        cull: skip the samples whose interpolated normal faces away from the light
-            (``V = 0`` there; the image does not change, module doc); ``False`` traces them.
+        cull: skip the samples whose (interpolated, vertex or face) normal faces away from the
+            light (``V = 0`` there; the image does not change, module doc); ``False`` traces
+            them.
 
     Returns:
-        One array per light module of ``scene.lights``, shape (N_i, H, W) with ``N_i`` the
-        module's light count, bool: True where the light reaches the sample, and on masked
-        pixels. Not differentiable (discrete). ``dl.shade(..., visibility=)`` reads a bool
-        visibility as 0 / 1 in its computing dtype, at one byte per light and sample (a float32
-        one moves four: measured 1.24 against 1.13 times the forward pass without shadows at
-        1024 x 1024, 4 lights; benchmarks/shading.py).
+        One array per light module of ``scene.lights``, shape (N_i, H, W) (``"phong"``),
+        (N_i, V) (``"gouraud"``) or (N_i, F) (``"flat"``) with ``N_i`` the module's light
+        count, bool: True where the light reaches the sample, and on masked pixels. Not
+        differentiable (discrete). ``dl.shade(..., visibility=)`` reads a bool visibility as
+        0 / 1 in its computing dtype, at one byte per light and sample (a float32 one moves
+        four: measured 1.24 against 1.13 times the forward pass without shadows at 1024 x
+        1024, 4 lights; benchmarks/shading.py).
 
     The samples are processed in chunks of 16,384, with the Embree backend in threads, one per
     core (NumPy and Embree both release the GIL); each chunk makes and traces the rays of every
     light.
     """
+    if shading not in SAMPLES:
+        raise ValueError(f"visibility.shading: expected one of {tuple(SAMPLES)} (shade_mesh's "
+                         f"shading models), got {shading!r}")
+    if shading != "phong":
+        backend = _check_common(mesh, scene, cull, backend, "visibility")
+        points, normals = ((mesh.vertices, mesh.normals) if shading == "gouraud"
+                           else face_samples(mesh))
+        return visibility_at(mesh, scene, points, normals, epsilon=epsilon, backend=backend,
+                             cull=cull)
     check_mesh(mesh)
     _check_fragments(fragments, _check_camera(camera))
-    if not isinstance(scene, Scene):
-        raise TypeError(f"visibility.scene: expected a difflight.Scene, got "
-                        f"{type(scene).__name__}")
-    if not isinstance(cull, bool):
-        raise TypeError(f"visibility.cull: expected True or False, got {type(cull).__name__}")
-    backend = resolve_backend(backend, "visibility", "shadow rays, which are O(rays x faces)",
-                              _embree_scene is not None)
-    epsilon = _check_epsilon(epsilon, mesh)
-    geometry = _geometry(_host(mesh.vertices, "mesh.vertices"), mesh.faces,
-                         _host(mesh.normals, "mesh.normals"))
-    lights = _lights(scene, geometry.centre)
+    backend = _check_common(mesh, scene, cull, backend, "visibility")
+    geometry, lights, epsilon = _setup(mesh, scene, epsilon)
     flat = [light for module in lights for light in module]
     h, w = fragments.shape
     v = np.ones((len(flat), h * w), bool)
@@ -471,27 +619,11 @@ def visibility(mesh: Mesh, scene: Scene, fragments: Fragments, camera: Perspecti
         camera_k = _host(camera.K, "camera.K")
         rotation = _host(camera.view.rotation, "camera.view")
         barycentric = np.asarray(fragments.barycentric).reshape(-1, 3)
-        tracer = (_embree_tracer if backend == "embree" else _numpy_tracer)(geometry)
 
-        def work(start: int) -> None:
-            px = pixel[start:start + CHUNK]
-            s = _samples(geometry.tables, plane, eye, face[px],
-                         rotation.T @ _pixel_rays(camera_k, w, px), barycentric[px])
-            for k, light in enumerate(flat):
-                r = _light_rays(s, light, epsilon, cull)
-                v[k, px] = np.where(r.traced, ~tracer(r.origin, r.direction, r.far), r.fixed)
+        def samples(start: int, stop: int) -> _Samples:
+            px = pixel[start:stop]
+            return _samples(geometry.tables, plane, eye, face[px],
+                            rotation.T @ _pixel_rays(camera_k, w, px), barycentric[px])
 
-        starts = range(0, len(pixel), CHUNK)
-        # Threads for Embree; the NumPy backend's matrix products are threaded by BLAS already.
-        threads = min(len(starts), os.cpu_count() or 1) if backend == "embree" else 1
-        if threads > 1:
-            with ThreadPoolExecutor(threads) as pool:
-                list(pool.map(work, starts))
-        else:
-            for start in starts:
-                work(start)
-    out, k = [], 0
-    for module in lights:
-        out.append(jax.device_put(v[k:k + len(module)].reshape(len(module), h, w)))
-        k += len(module)
-    return tuple(out)
+        v[:, pixel] = _trace(geometry, flat, len(pixel), samples, epsilon, cull, backend)
+    return _per_module(v, lights, (h, w))

@@ -88,6 +88,15 @@ non-convergence) and vectorises the *globalisation*:
   a prior / smoothness makes well posed): an unconstrained pixel crawls along its flat valley
   for ever and would hold every solve to ``max_steps``.
 
+Shadows
+-------
+``visibility=`` (one (N_i, H, W) array per light module, as ``dl.shade`` takes it) multiplies
+each light's diffuse and specular terms per pixel, held fixed: the model is ``render_images``
+with it, so the JVPs, the grid initialisation (still affine in the coefficients), the Schur
+step and the conditioning see it without change; compaction gathers it with the pixels. A
+pixel a light does not reach (``V = 0``) gets no information from that light's image and
+counts one lit image less.
+
 What the data constrain
 -----------------------
 Each pixel's Jacobian ``J_rel`` with respect to relative changes of its physical parameters (the
@@ -141,7 +150,14 @@ from ._maps_result import MapsResult as MapsResult
 from ._maps_result import MapsRESULTS as MapsRESULTS
 from ._maps_result import _conditioning_from, _constrained, _default_min_lit
 from ._maps_result import map_conditioning as map_conditioning
-from ._maps_setup import _build_problem, _check_inputs, _compacted, _Problem, _weight
+from ._maps_setup import (
+    _build_problem,
+    _check_inputs,
+    _check_visibility,
+    _compacted,
+    _Problem,
+    _weight,
+)
 from ._maps_setup import render_images as render_images
 from ._maps_step import _global_prior_cost, _init_state, _Options, _run_maps
 
@@ -225,6 +241,7 @@ def fit_maps(
     init: Literal["grid", "given"] = "grid",
     shininess_grid: Sequence[float] = tuple(2.0 ** np.arange(0.25, 8.01, 0.25)),
     throw: bool = True,
+    visibility: tuple | None = None,
 ) -> MapsResult:
     """Fit per-pixel material maps (and optionally global parameters) to several images.
 
@@ -276,6 +293,15 @@ def fit_maps(
             solve failed (as optimistix does; the error names the cause, see
             :class:`MapsRESULTS`); with ``throw=False`` the last iterate is returned with
             ``converged=False`` and ``result`` / ``message`` saying why.
+        visibility: shadows the targets were seen with, as :func:`difflight.shade` takes them:
+            a tuple with one ``(N_i, H, W)`` array (bool, or floats in [0, 1]: soft shadows)
+            or ``None`` per light module of ``scene.lights``. ``V_i`` multiplies light i's
+            diffuse and specular terms at each pixel (its ambient term stays unshadowed);
+            with ``images="per_light"`` image j of the module is shaded with
+            ``visibility[m][j]``. Held fixed (data, not differentiated). A pixel where a light
+            is fully shadowed (``V = 0``) learns nothing about kd, ks, shininess from that
+            light's image, so it counts one lit image less (``lit_images``, ``constrained``).
+            ``None``: no shadows.
 
     Returns:
         A :class:`MapsResult`.
@@ -292,6 +318,8 @@ def fit_maps(
         raise ValueError("fit_maps: shininess_grid must be a non-empty sequence of values >= 1, "
                          f"got {shininess_grid!r}")
     targets, valid = _check_inputs("fit_maps", scene, gbuffer, targets, images)
+    visibility = given_visibility = _check_visibility("fit_maps", visibility, scene,
+                                                      gbuffer.shape)
     smooth_on = any(_weight(v, "smoothness") > 0 for v in (
         smoothness if isinstance(smoothness, (list, tuple)) else [smoothness]))
     # Without smoothness the pixels are independent: solve only those inside the mask, as a
@@ -300,9 +328,10 @@ def fit_maps(
     compact = None if smooth_on else np.flatnonzero(np.asarray(valid))
     model = (scene, gbuffer)
     if compact is not None:
-        model, targets, prior = _compacted(model, targets, prior, gbuffer.shape, compact)
+        model, targets, prior, visibility = _compacted(model, targets, prior, gbuffer.shape,
+                                                       compact, visibility)
     problem, tm0, tg0 = _build_problem(*model, targets, free, images, prior, prior_weight,
-                                       smoothness, smoothness_kind, tv_eps)
+                                       smoothness, smoothness_kind, tv_eps, visibility)
     dtype = tm0.dtype
     default_tol = 0.1 * float(np.sqrt(np.finfo(dtype).eps))
     num = lambda v: jnp.asarray(v, dtype)  # noqa: E731
@@ -340,5 +369,5 @@ def fit_maps(
         constrained=_constrained(valid, sigma_min, lit, constrained_tol, min_lit),
         cost=cost, data_cost=data_cost, iterations=steps, global_iterations=outer,
         converged=result == MapsRESULTS.successful, n_unconverged=jnp.sum(unconverged),
-        result=result,
+        result=result, visibility=given_visibility,
     )

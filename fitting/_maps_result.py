@@ -18,7 +18,7 @@ import difflight as dl
 
 from ._maps_jacobian import _comb, _push
 from ._maps_linalg import block_gram, extreme_eigenvalues, sum0
-from ._maps_setup import _build_problem, _check_inputs, _Problem
+from ._maps_setup import _build_problem, _check_inputs, _check_visibility, _Problem
 
 __all__ = ["MapsResult", "MapsRESULTS", "map_conditioning", "MapConditioning"]
 
@@ -91,7 +91,8 @@ class MapsResult(eqx.Module):
         condition: (H, W) ``sigma_max / sigma_min`` of the same Jacobian (inf where
             ``sigma_min == 0``).
         lit_images: (H, W) int, the number of images in which the pixel's radiance responds to
-            its parameters (``|J_rel|`` of that image above ``constrained_tol``).
+            its parameters (``|J_rel|`` of that image above ``constrained_tol``; an image whose
+            light the given ``visibility`` shadows at the pixel does not count).
         constrained: (H, W) bool, ``sigma_min > constrained_tol`` and
             ``lit_images >= min_lit_images``: the data pin the pixel down.
         cost: the final value of the whole cost F (data + prior + smoothness).
@@ -106,6 +107,10 @@ class MapsResult(eqx.Module):
         result: a :class:`MapsRESULTS` item: ``successful``, ``max_steps_reached``,
             ``stalled`` (damping at its cap without an accepted step) or
             ``linear_solve_failed``; ``message`` is its text.
+        visibility: the visibility the fit shaded with (``fit_maps(..., visibility=)``, checked:
+            one (N_i, H, W) JAX array or ``None`` per light module), or ``None`` without
+            shadows; ``render_images(result.scene, result.gbuffer, images, result.visibility)``
+            gives the fitted images.
     """
 
     scene: dl.Scene
@@ -122,6 +127,7 @@ class MapsResult(eqx.Module):
     converged: Array
     n_unconverged: Array
     result: MapsRESULTS
+    visibility: tuple | None = None
 
     @property
     def message(self) -> str:
@@ -150,18 +156,22 @@ def map_conditioning(
     images: Literal["per_light", "combined"] = "per_light",
     constrained_tol: float = 1e-3,
     min_lit_images: int | None = None,
+    visibility: tuple | None = None,
 ) -> MapConditioning:
     """How well the images of ``scene`` would pin down each pixel's free map values.
 
     The same per-pixel ``sigma_min`` / ``condition`` / ``constrained`` maps that
     :func:`fit_maps` returns, evaluated at the scene's current values (for example at the truth,
     to design an experiment: which pixels will a given set of lights constrain?). Global fields
-    selected by ``free`` are held fixed.
+    selected by ``free`` are held fixed. ``visibility``: shadows, as :func:`fit_maps` takes
+    them (a light that does not reach a pixel tells nothing about it).
     """
     _, valid = _check_inputs("map_conditioning", scene, gbuffer, None, images)
+    visibility = _check_visibility("map_conditioning", visibility, scene, gbuffer.shape)
     n = sum(m.count for m in scene.lights) if images == "per_light" else 1
     dummy = jnp.zeros((n,) + gbuffer.shape + (3,), jnp.result_type(float))
-    problem, tm, tg = _build_problem(scene, gbuffer, dummy, free, images)
+    problem, tm, tg = _build_problem(scene, gbuffer, dummy, free, images,
+                                     visibility=visibility)
     sigma_min, condition, lit = _conditioning(problem, tm, tg,
                                               jnp.asarray(constrained_tol, tm.dtype))
     min_lit = _default_min_lit(problem) if min_lit_images is None else int(min_lit_images)

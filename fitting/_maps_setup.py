@@ -205,24 +205,32 @@ def _global_probes(leaves, n_images: int, g: int):
 
 
 def render_images(
-    scene: dl.Scene, gbuffer: dl.GBuffer, images: Literal["per_light", "combined"] = "per_light"
+    scene: dl.Scene, gbuffer: dl.GBuffer, images: Literal["per_light", "combined"] = "per_light",
+    visibility: tuple | None = None,
 ) -> Float[Array, "n *b 3"]:
     """The images the maps fit compares with its targets.
 
     ``images="per_light"``: one image per light of the scene (the lights of all modules in order),
     each shaded with that light alone plus the light-independent terms (emissive, global
     ambient): shape ``(N_lights, *b, 3)``. ``images="combined"``: ``shade(scene, gbuffer)[None]``.
+
+    ``visibility``: shadows, as :func:`difflight.shade` takes them (one ``(N_i, *b)`` array or
+    ``None`` per light module; ``V_i`` multiplies light i's diffuse and specular terms, its
+    ambient term stays unshadowed); per light, image ``j`` of module ``m`` is shaded with
+    ``visibility[m][j]``. ``None``: no shadows.
     """
     if images == "combined":
-        return dl.shade(scene, gbuffer)[None]
+        return dl.shade(scene, gbuffer, visibility=visibility)[None]
     out = []
-    for module in scene.lights:
+    for m, module in enumerate(scene.lights):
+        v_m = None if visibility is None else visibility[m]
 
-        def one(light):
+        def one(light, v):
             light = jax.tree_util.tree_map(lambda x: x[None], light)
-            return dl.shade(eqx.tree_at(lambda s: s.lights, scene, (light,)), gbuffer)
+            return dl.shade(eqx.tree_at(lambda s: s.lights, scene, (light,)), gbuffer,
+                            visibility=None if v is None else (v[None],))
 
-        out.append(jax.vmap(one)(module))
+        out.append(jax.vmap(one)(module, v_m))
     return jnp.concatenate(out)
 
 
@@ -232,6 +240,7 @@ class _Problem(eqx.Module):
     axes and the pixels stay the fast, vectorised ones."""
 
     model: tuple  # (scene, gbuffer)
+    visibility: tuple | None  # one (N_i, H, W) array or None per light module; None: no shadows
     targets: Array  # (R, H, W)
     target_energy: Array  # (H, W) sum of squared targets per pixel
     valid: Array  # (H, W) bool
@@ -295,7 +304,8 @@ class _Problem(eqx.Module):
             flat[leaf.index] = orig[leaf.index]
         dt = theta_g.dtype
         return _Problem(
-            model=jax.tree_util.tree_unflatten(treedef, flat), targets=self.targets,
+            model=jax.tree_util.tree_unflatten(treedef, flat), visibility=self.visibility,
+            targets=self.targets,
             target_energy=self.target_energy, valid=self.valid, prior_m=self.prior_m,
             prior_wm=self.prior_wm, prior_g=jnp.zeros((0,), dt), prior_wg=jnp.zeros((0,), dt),
             smooth_w=self.smooth_w, tv_eps=self.tv_eps, leaves=maps_only,
@@ -306,7 +316,7 @@ class _Problem(eqx.Module):
     def residual(self, theta_m: Array, theta_g: Array) -> Array:
         """(R, H, W) masked residuals ``I(theta) - T``."""
         scene, gbuffer = self.with_physical(theta_m, theta_g)
-        image = _planar(render_images(scene, gbuffer, self.images))
+        image = _planar(render_images(scene, gbuffer, self.images, self.visibility))
         return jnp.where(self.valid[None], image - self.targets, 0)
 
 
@@ -369,14 +379,29 @@ def _check_inputs(caller, scene, gbuffer, targets, images):
     return targets, valid
 
 
+def _check_visibility(caller: str, visibility, scene: dl.Scene, batch: tuple[int, ...]):
+    """A user-given visibility for the maps fit, checked as :func:`difflight.check_visibility`
+    checks it (a tuple with one ``(N_i, H, W)`` array or ``None`` per light module, bool or
+    floating, finite, in [0, 1]), the error prefixed with ``caller``. Returns the entries as JAX
+    arrays, or ``None`` when there are none (no shadows)."""
+    if visibility is None:
+        return None
+    try:
+        checked = dl.check_visibility(visibility, scene, batch)
+    except (TypeError, ValueError) as err:
+        raise type(err)(f"{caller}: {err}") from None
+    return None if all(v is None for v in checked) else checked
+
+
 # ------------------------------------------------------------------------------------------------
 # the problem from the inputs
 # ------------------------------------------------------------------------------------------------
 
 
 def _build_problem(scene, gbuffer, targets, free, images, prior=None, prior_weight=0.0,
-                   smoothness=0.0, smoothness_kind="l2", tv_eps=1e-2):
-    """The static description and the initial values (tm0 (K, H, W), tg0 (G,))."""
+                   smoothness=0.0, smoothness_kind="l2", tv_eps=1e-2, visibility=None):
+    """The static description and the initial values (tm0 (K, H, W), tg0 (G,)); ``visibility``
+    as :func:`_check_visibility` returns it."""
     h, w = gbuffer.shape
     n_images = targets.shape[0]
     valid = jnp.ones((h, w), bool) if gbuffer.mask is None else gbuffer.mask
@@ -432,7 +457,7 @@ def _build_problem(scene, gbuffer, targets, free, images, prior=None, prior_weig
 
     probes, probe_of, image_mask = _global_probes(leaves, n_images, g)
     problem = _Problem(
-        model=(scene, gbuffer), targets=_planar(targets),
+        model=(scene, gbuffer), visibility=visibility, targets=_planar(targets),
         target_energy=jnp.sum(targets**2, axis=(0, 3)), valid=valid,
         prior_m=prior_m, prior_wm=jnp.asarray(prior_wm, dtype),
         prior_g=prior_g, prior_wg=jnp.asarray(prior_wg, dtype),
@@ -445,9 +470,10 @@ def _build_problem(scene, gbuffer, targets, free, images, prior=None, prior_weig
     return problem, tm0, tg0
 
 
-def _compacted(model, targets, prior, shape, index):
-    """(model, targets, prior) restricted to the pixels ``index`` (flat indices into ``shape``),
-    as a sample shape (1, P): every leaf whose leading axes are ``shape`` is gathered."""
+def _compacted(model, targets, prior, shape, index, visibility=None):
+    """(model, targets, prior, visibility) restricted to the pixels ``index`` (flat indices into
+    ``shape``), as a sample shape (1, P): every leaf whose leading axes are ``shape`` is
+    gathered, and each visibility (N_i, H, W) becomes (N_i, 1, P) (the same pixels)."""
     def take(x):
         if x is None or not hasattr(x, "shape") or tuple(np.shape(x)[:2]) != tuple(shape):
             return x
@@ -458,4 +484,7 @@ def _compacted(model, targets, prior, shape, index):
     targets = jnp.moveaxis(take(jnp.moveaxis(targets, 0, 2)), 2, 0)  # (n, 1, P, 3)
     if prior is not None and isinstance(prior, (list, tuple)):
         prior = type(prior)(take(v) if v is not None and np.ndim(v) >= 2 else v for v in prior)
-    return model, targets, prior
+    if visibility is not None:
+        visibility = tuple(None if v is None else v.reshape(v.shape[0], -1)[:, index][:, None]
+                           for v in visibility)
+    return model, targets, prior, visibility

@@ -11,6 +11,9 @@ barycentrics are fixed when it is built (the mesh and camera are data, not unkno
 * ``"flat"``: the equation runs on an (F,) G-buffer of the face centroids; each pixel takes
   its face's colour.
 
+A given or traced visibility lives on the same samples: (N_i, H, W) for Phong, (N_i, V) for
+Gouraud, (N_i, F) for flat (``dl.visibility(..., shading=)``).
+
 The scene's lights are in world space (the mesh's), as for ``shade_mesh``: each residual
 evaluation moves them to view space with the camera (a rigid transform, differentiable).
 Free per-vertex colours and texels (many unknowns, each pixel reading 3 vertices or 4 texels)
@@ -45,10 +48,11 @@ class MeshObservation(Observation):
         mask, weight, lights: as for :class:`fitting.Observation` (default mask: the pixels
             that see the mesh).
         visibility: shadows held fixed, as :class:`fitting.Observation` takes them (one
-            ``(N_i, H, W)`` array or ``None`` per light module), e.g. ``dl.visibility(mesh,
-            scene, fragments, camera)``; ``"phong"`` only (visibility is per pixel).
-            :func:`fitting.fit` with ``shadows=mesh`` computes it, and recomputes it between
-            solves as the lights move.
+            array or ``None`` per light module) at the samples the equation runs at:
+            ``(N_i, H, W)`` per pixel for ``"phong"``, ``(N_i, V)`` per vertex for
+            ``"gouraud"``, ``(N_i, F)`` per face for ``"flat"``; e.g. ``dl.visibility(mesh,
+            scene, fragments, camera, shading=shading)``. :func:`fitting.fit` with
+            ``shadows=mesh`` computes it, and recomputes it between solves as the lights move.
 
     The scene's material fields must be scalars or RGB triples (per-vertex and textured
     material fields are not supported here yet); ``K_d`` may come from the mesh's colours.
@@ -75,12 +79,9 @@ class MeshObservation(Observation):
                              f"got {shading!r}")
         if fragments is None:
             fragments = dl.rasterize(mesh, camera)
-        if visibility is not None and shading != "phong":
-            raise ValueError(f"MeshObservation.visibility: shadows need shading='phong' (the "
-                             f"visibility is per pixel), got shading={shading!r}")
         pixels = dl.interpolate(mesh, fragments, camera)
         super().__init__(pixels, target, mask=mask, weight=weight, lights=lights,
-                         visibility=visibility)
+                         visibility=visibility if shading == "phong" else None)
         self.fragments = fragments
         self.camera = camera
         self.view = camera.view
@@ -98,6 +99,7 @@ class MeshObservation(Observation):
             self.gbuffer = dl.face_gbuffer(mesh, camera)
             self.corners = jax.device_put(face[..., None].astype(np.int32))
             self.weights = jnp.ones(face.shape + (1,), self.target.dtype)
+        self.visibility = _samples_visibility(visibility, self.gbuffer.shape, shading)
 
     def render(self, scene: dl.Scene) -> Array:
         """``shade_mesh``'s image for ``scene`` (lights in world space), with the fixed
@@ -131,3 +133,21 @@ class MeshObservation(Observation):
             lambda o: (o.target, o.scale, o.corners, o.weights, o.hit), self,
             (take(self.target, True), take(self.scale, True),
              *(take(getattr(self, n)) for n in ("corners", "weights", "hit"))))
+
+
+def _samples_visibility(visibility, samples: tuple[int, ...], shading: str) -> tuple | None:
+    """A Gouraud / flat visibility, one ``(N_i, V)`` / ``(N_i, F)`` array (or ``None``) per
+    light module, on the device (the values are checked by ``make_problem``)."""
+    if visibility is None:
+        return None
+    if not isinstance(visibility, tuple | list):
+        raise TypeError("MeshObservation.visibility: expected a tuple with one array (or None) "
+                        f"per light module, got {type(visibility).__name__}")
+    visibility = tuple(None if v is None else jax.device_put(np.asarray(v)) for v in visibility)
+    what = "vertex" if shading == "gouraud" else "face"
+    for i, v in enumerate(visibility):
+        if v is not None and tuple(v.shape[1:]) != samples:
+            raise ValueError(f"MeshObservation.visibility[{i}]: expected shape (N, {samples[0]}) "
+                             f"for shading={shading!r} (one value per light and {what}), got "
+                             f"{tuple(v.shape)}")
+    return visibility

@@ -551,8 +551,9 @@ class FitResult:
         stalled: ``None``, or why a solve optimistix calls successful is not a solution (see
             :func:`stall_message`; also issued as :class:`StalledFitWarning`); ``success`` is
             False then.
-        shadow_rounds: with ``fit(..., shadows=mesh)``, the number of pixels whose visibility
-            (any light) changed after each solve; the last is 0 when the shadows settled.
+        shadow_rounds: with ``fit(..., shadows=mesh)``, the number of samples (pixels;
+            vertices for Gouraud, faces for flat observations) whose visibility (any light)
+            changed after each solve; the last is 0 when the shadows settled.
             ``steps``, ``wall_time`` and ``compile_time`` are summed over the solves.
     """
 
@@ -611,15 +612,17 @@ def _fit_with_shadows(scene, observations, free, mesh, max_rounds, **options) ->
         raise ValueError(f"max_shadow_rounds: expected an int >= 1, got {max_rounds!r}")
     obs = _as_observations(observations)
     for i, o in enumerate(obs):
-        if not (isinstance(o, MeshObservation) and o.shading == "phong"):
-            raise TypeError(f"observations[{i}]: shadows= needs MeshObservations with "
-                            "shading='phong' (the shadow rays start at its pixels)")
+        if not isinstance(o, MeshObservation):
+            raise TypeError(f"observations[{i}]: shadows= needs MeshObservations (the shadow "
+                            "rays start at its pixels, vertices or faces)")
 
     def visibilities(s):
-        return [dl.visibility(mesh, _lit(s, o.lights), o.fragments, o.camera) for o in obs]
+        return [dl.visibility(mesh, _lit(s, o.lights), o.fragments, o.camera, shading=o.shading)
+                for o in obs]
 
     def changed(a, b) -> int:
-        """Pixels where any light's visibility differs, over all observations."""
+        """Samples (pixels, vertices or faces) where any light's visibility differs, over all
+        observations."""
         count = 0
         for u, v in zip(a, b, strict=True):
             diff = [np.any(np.asarray(x) != np.asarray(y), axis=0)
@@ -706,12 +709,13 @@ def fit(
             problems, where tracing one pass per group costs more than it saves (the
             ``difflight`` command's choice; ``fitting._problem.AUTO_DENSE_MAX``).
         shadows: the :class:`difflight.Mesh` that casts the shadows (every observation a
-            ``"phong"`` :class:`fitting.MeshObservation` of it): the visibility is computed
-            with :func:`difflight.visibility` for the start, held fixed during a solve (it is
+            :class:`fitting.MeshObservation` of it): the visibility is computed with
+            :func:`difflight.visibility` (at the pixels, vertices or face centroids of each
+            observation's shading model) for the start, held fixed during a solve (it is
             discrete: the gradient ignores shadow boundaries), recomputed for the solved scene,
-            and the fit repeated from there until no pixel's visibility changes, at most
+            and the fit repeated from there until no sample's visibility changes, at most
             ``max_shadow_rounds`` solves (a :class:`StalledFitWarning` if they still change).
-            ``FitResult.shadow_rounds`` reports the changed pixels per solve.
+            ``FitResult.shadow_rounds`` reports the changed samples per solve.
         buckets: pad the compacted observations to a few bucket sizes with weight 0 (see
             :func:`fitting.make_problem`), so that a new mask whose pixel count shares a
             bucket reuses the compiled solver (no compile at all in the same process).

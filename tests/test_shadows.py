@@ -291,8 +291,9 @@ def test_fit_with_shadows_bad_input():
     gb = dl.interpolate(mesh, frags, camera)
     with pytest.raises(TypeError, match=r"observations\[0\]: shadows= needs MeshObservations"):
         fitting.fit(scene, fitting.Observation(gb, target), free, shadows=mesh)
-    with pytest.raises(ValueError, match="MeshObservation.visibility: shadows need "
-                                         "shading='phong'"):
+    with pytest.raises(ValueError, match=r"MeshObservation.visibility\[0\]: expected shape "
+                                         r"\(N, \d+\) for shading='flat' \(one value per light "
+                                         "and face"):
         fitting.MeshObservation(mesh, frags, camera, target, shading="flat",
                                 visibility=dl.visibility(mesh, scene, frags, camera))
     with pytest.raises(ValueError, match=r"observations\[0\]\.visibility\[0\]: expected shape"):
@@ -322,3 +323,64 @@ def test_fit_and_fit_batch_with_a_given_visibility():
         batch = fitting.fit_batch([start, start], [[shadowed], [shadowed]], free)
         for r in batch:
             np.testing.assert_allclose(r.scene.material.kd, s.material.kd, rtol=1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shading", ["gouraud", "flat"])
+def test_mesh_observation_with_vertex_and_face_visibility(shading):
+    """MeshObservation(shading="gouraud" | "flat", visibility=) shades with the per-vertex /
+    per-face visibility: its render equals shade_mesh's with shadows, and a fit of the light's
+    intensity to that image recovers it exactly only with the visibility."""
+    import fitting
+
+    with enable_x64(True):
+        mesh = _sphere_on_plane()
+        camera = dl.PerspectiveCamera(dl.look_at((0.0, -6.0, 4.5), (0.0, 0.0, 0.3)), width=48,
+                                      height=36, fov_y=0.75)
+        frags = dl.rasterize(mesh, camera)
+        truth = _lit_scene([1.6, 0.9, 3.2], [0.9, 0.8, 0.7])
+        vis = dl.visibility(mesh, truth, frags, camera, shading=shading)
+        count = mesh.vertex_count if shading == "gouraud" else mesh.face_count
+        assert vis[0].shape == (1, count) and 0.02 < 1 - float(np.mean(vis[0])) < 0.6
+        target = dl.shade_mesh(truth, mesh, frags, camera, shading=shading, shadows=True)
+        obs = fitting.MeshObservation(mesh, frags, camera, target, shading=shading,
+                                      visibility=vis)
+        np.testing.assert_allclose(obs.render(truth), target, rtol=1e-12, atol=1e-14)
+        start = _lit_scene([1.6, 0.9, 3.2], [0.6, 0.6, 0.6])
+        free = lambda s: s.lights[0].diffuse  # noqa: E731
+        result = fitting.fit(start, obs, free)
+        np.testing.assert_allclose(result.scene.lights[0].diffuse[0], [0.9, 0.8, 0.7],
+                                   rtol=0, atol=1e-9)
+        plain = fitting.fit(start, fitting.MeshObservation(mesh, frags, camera, target,
+                                                           shading=shading), free)
+        assert np.max(np.abs(np.asarray(plain.scene.lights[0].diffuse[0]) - [0.9, 0.8, 0.7])
+                      ) > 1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shading", ["gouraud", "flat"])
+def test_fit_with_shadows_recomputed_for_gouraud_and_flat(shading):
+    """fitting.fit(..., shadows=mesh) with a Gouraud / flat observation recomputes the vertex /
+    face visibility between solves: the light's intensity and position are recovered and the
+    final visibility is the true one, sample for sample."""
+    import fitting
+
+    with enable_x64(True):
+        mesh = _sphere_on_plane()
+        camera = dl.PerspectiveCamera(dl.look_at((0.0, -6.0, 4.5), (0.0, 0.0, 0.3)), width=64,
+                                      height=48, fov_y=0.75)
+        frags = dl.rasterize(mesh, camera)
+        truth = _lit_scene([1.6, 0.9, 3.2], [0.9, 0.8, 0.7])
+        true_v = dl.visibility(mesh, truth, frags, camera, shading=shading)
+        target = dl.shade_mesh(truth, mesh, frags, camera, shading=shading, shadows=True)
+        obs = fitting.MeshObservation(mesh, frags, camera, target, shading=shading)
+        start = _lit_scene([1.45, 1.05, 3.35], [0.6, 0.6, 0.6])
+        free = lambda s: (s.lights[0].diffuse, s.lights[0].position)  # noqa: E731
+        result = fitting.fit(start, obs, free, shadows=mesh)
+        assert result.success, result.message
+        assert result.shadow_rounds[-1] == 0 and result.shadow_rounds[0] > 0
+        got = result.scene.lights[0]
+        np.testing.assert_allclose(got.position[0], [1.6, 0.9, 3.2], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(got.diffuse[0], [0.9, 0.8, 0.7], rtol=0, atol=1e-5)
+        final_v = dl.visibility(mesh, result.scene, frags, camera, shading=shading)
+        np.testing.assert_array_equal(np.asarray(final_v[0]), np.asarray(true_v[0]))

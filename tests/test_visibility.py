@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference as ref
 import trimesh
 
 import difflight as dl
@@ -410,3 +411,175 @@ def test_check_visibility_accepts_and_converts():
 def test_check_visibility_bad_input(visibility, error, match):
     with pytest.raises(error, match=match):
         check_visibility(visibility, two_module_scene(), (4, 5))
+
+
+# --------------------------------------------------------------------------------------------
+# Gouraud and flat shadows: visibility at the vertices and at the face centroids
+# --------------------------------------------------------------------------------------------
+
+GRID = 40  # plane cells per side: 0.1 units, 1,681 vertices, 3,200 faces
+DIRECTION = np.array([0.35, -0.25, -1.0])
+
+
+def grid_plane_and_occluder() -> dl.Mesh:
+    """The square [-2, 2]^2 at z = 0 as a GRID x GRID grid of triangles, and the triangle
+    OCCLUDER at z = 1 (the last face, the last 3 vertices); every normal +z."""
+    g = np.linspace(-2.0, 2.0, GRID + 1)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], -1)
+    idx = np.arange((GRID + 1) ** 2).reshape(GRID + 1, GRID + 1)
+    a, b, c, d = (idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(),
+                  idx[:-1, 1:].ravel())
+    f = np.concatenate([np.stack([a, b, c], -1), np.stack([a, c, d], -1)])
+    vertices = np.concatenate([v, OCCLUDER])
+    faces = np.concatenate([f, [[len(v), len(v) + 1, len(v) + 2]]])
+    return dl.Mesh(vertices, faces, normals=np.tile([0.0, 0.0, 1.0], (len(vertices), 1)))
+
+
+def _light(kind: str):
+    """(the light, ``towards_light`` for a directional light, the position for a point)."""
+    if kind == "point":
+        return dl.PointLight(LIGHT, 0.0, 1.0, 1.0), None, LIGHT
+    towards = -DIRECTION / np.linalg.norm(DIRECTION)
+    return dl.DirectionalLight(DIRECTION, 0.0, 1.0, 1.0), towards, None
+
+
+def _hand_samples(mesh, shading):
+    """The samples by hand (float64): the vertices, or the mean of each face's corners."""
+    v = np.asarray(mesh.vertices, np.float64)
+    return v if shading == "gouraud" else v[mesh.faces].mean(axis=1)
+
+
+@pytest.mark.parametrize("shading", ["gouraud", "flat"])
+@pytest.mark.parametrize("kind", ["point", "directional"])
+def test_gouraud_and_flat_shadows_are_the_projection_at_their_samples(shading, kind):
+    """V at the vertices (Gouraud) / face centroids (flat) of a dense plane under an occluding
+    triangle: 0 exactly where the triangle's central (point light) or parallel (directional)
+    projection covers the sample, judged by hand, away from a 4 epsilon band around the
+    outline; 1 on the occluder itself."""
+    mesh = grid_plane_and_occluder()
+    light, towards, position = _light(kind)
+    scene = dl.Scene([light], MATERIAL)
+    (v,) = dl.visibility(mesh, scene, shading=shading)
+    count = mesh.vertex_count if shading == "gouraud" else mesh.face_count
+    assert v.shape == (1, count) and v.dtype == bool
+    v = np.asarray(v[0])
+    samples = _hand_samples(mesh, shading)
+    occluder = (np.arange(count) >= count - 3) if shading == "gouraud" else (
+        np.arange(count) == count - 1)
+    expected, band = expected_plane_shadow(samples[~occluder], towards, position,
+                                           outline_band(mesh))
+    plane = v[~occluder]
+    assert np.all(plane[expected & ~band] == 0), "lit where the triangle's shadow falls"
+    assert np.all(plane[~expected & ~band] == 1), "shadowed outside the triangle's shadow"
+    assert (expected & ~band).sum() > 30 and (~expected & ~band).sum() > 1000
+    assert band.sum() <= 10
+    assert np.all(v[occluder] == 1)
+    # the same rays as from the pixels: the two backends agree, samples by hand agree
+    np.testing.assert_array_equal(
+        np.asarray(dl.visibility(mesh, scene, shading=shading, backend="numpy")[0][0]), v)
+    normals = np.tile([0.0, 0.0, 1.0], (count, 1))
+    np.testing.assert_array_equal(np.asarray(dl.visibility_at(mesh, scene, samples,
+                                                              normals)[0][0]), v)
+
+
+def _world_gbuffer(points, normals, mask=None):
+    g = {"normal": normals, "position": points}
+    if mask is not None:
+        g["mask"] = mask
+    return g
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shading", ["gouraud", "flat"])
+def test_shade_mesh_shadows_are_the_sample_equation_with_v_by_hand(shading):
+    """shade_mesh(..., shadows=True) for Gouraud / flat: the float64 reference equation at the
+    vertices / centroids (world space, eye at the camera) with V applied there (the analytic
+    projection's V outside the outline band, checked above), then blended with the
+    barycentrics (Gouraud) or taken per face (flat)."""
+    from conftest import enable_x64, to_dl_scene
+
+    with enable_x64(True):
+        mesh = grid_plane_and_occluder()
+        cam = camera()
+        frags = dl.rasterize(mesh, cam)
+        ref_scene = {"lights": [{"type": "point", "position": LIGHT, "ambient": 0.05,
+                                 "diffuse": np.array([0.9, 0.8, 0.7]), "specular": 0.6,
+                                 "attenuation": np.array([1.0, 0.0, 0.05])}],
+                     "material": {"ka": 0.2, "kd": np.array([0.7, 0.5, 0.3]), "ks": 0.4,
+                                  "shininess": 12.0},
+                     "global_ambient": 0.03, "fog": None, "specular": "blinn"}
+        scene = to_dl_scene(ref_scene)
+        image = np.asarray(dl.shade_mesh(scene, mesh, frags, cam, shading=shading,
+                                         shadows=True))
+        (v,) = dl.visibility(mesh, scene, frags, cam, shading=shading)
+        samples = _hand_samples(mesh, shading)
+        count = len(samples)
+        expected, band = expected_plane_shadow(samples, None, LIGHT, outline_band(mesh))
+        plane = np.arange(count) < count - (3 if shading == "gouraud" else 1)
+        judged = plane & ~band
+        np.testing.assert_array_equal(np.asarray(v[0])[judged], ~expected[judged])
+        normals = np.tile([0.0, 0.0, 1.0], (count, 1))
+        colours = ref.shade_reference(ref_scene, _world_gbuffer(samples, normals),
+                                      eye=np.asarray(cam.view.eye, np.float64),
+                                      visibility=[np.asarray(v[0], np.float64)])
+        face = np.asarray(frags.face)
+        mask = np.asarray(frags.mask)
+        if shading == "gouraud":
+            w = np.asarray(dl.barycentrics(mesh, frags, cam), np.float64)
+            want = np.einsum("hwk,hwkc->hwc", w, colours[mesh.faces[np.maximum(face, 0)]])
+        else:
+            want = colours[np.maximum(face, 0)]
+        want = np.where(mask[..., None], want, 0)
+        np.testing.assert_allclose(image, want, rtol=1e-12, atol=1e-13)
+        # the shadow is in the image: without it the shadowed samples are brighter
+        plain = np.asarray(dl.shade_mesh(scene, mesh, frags, cam, shading=shading))
+        assert (plain - image).max() > 0.3
+        # a given visibility of the samples' shape is the same image
+        given = np.asarray(dl.shade_mesh(scene, mesh, frags, cam, shading=shading,
+                                         visibility=(np.asarray(v),)))
+        np.testing.assert_array_equal(given, image)
+
+
+@pytest.mark.slow
+def test_gouraud_shadow_is_blurred_across_faces():
+    """A Gouraud shadow edge is a ramp over the faces it crosses (the vertex visibility is
+    interpolated like the colours): pixels strictly between lit and shadowed vertex values
+    exist; a flat one has one value per face, none between."""
+    mesh = grid_plane_and_occluder()
+    cam = camera()
+    frags = dl.rasterize(mesh, cam)
+    scene = dl.Scene([dl.PointLight(LIGHT, 0.0, 1.0, 0.0)], dl.Material(ka=0.0, kd=1.0, ks=0.0,
+                                                                          shininess=1.0))
+    face = np.asarray(frags.face)
+    plane = np.isin(face, np.arange(mesh.face_count - 1))
+    for shading in ("gouraud", "flat"):
+        lit = np.asarray(dl.shade_mesh(scene, mesh, frags, cam, shading=shading))[..., 0]
+        shadowed = np.asarray(dl.shade_mesh(scene, mesh, frags, cam, shading=shading,
+                                            shadows=True))[..., 0]
+        ratio = shadowed[plane] / lit[plane]
+        between = ((ratio > 1e-3) & (ratio < 1 - 1e-3)).sum()
+        if shading == "gouraud":
+            assert between > 50
+        else:
+            assert between == 0 and (ratio < 1e-3).sum() > 100
+
+
+def test_bad_sample_visibility():
+    mesh = grid_plane_and_occluder()
+    cam = camera()
+    frags = dl.rasterize(mesh, cam)
+    scene = dl.Scene([dl.PointLight(LIGHT, 0.0, 1.0, 1.0)], MATERIAL)
+    with pytest.raises(ValueError, match=r"visibility\.shading: expected one of"):
+        dl.visibility(mesh, scene, frags, cam, shading="smooth")
+    with pytest.raises(ValueError, match=r"visibility_at\.normals: expected the points' shape"):
+        dl.visibility_at(mesh, scene, np.zeros((4, 3)), np.zeros((5, 3)))
+    with pytest.raises(ValueError, match=r"visibility_at\.points: NaN or Inf in 1 sample"):
+        dl.visibility_at(mesh, scene, [[0.0, 0.0, np.nan]], [[0.0, 0.0, 1.0]])
+    pixels = dl.visibility(mesh, scene, frags, cam)
+    with pytest.raises(ValueError, match=r"shade_mesh\.visibility\[0\]: expected shape "
+                                         r"\(1, 1684\).*one value per vertex"):
+        dl.shade_mesh(scene, mesh, frags, cam, shading="gouraud", visibility=pixels)
+    with pytest.raises(ValueError, match=r"shade_mesh\.visibility\[0\]: .*\[0, 1\]"):
+        dl.shade_mesh(scene, mesh, frags, cam, shading="flat",
+                      visibility=(np.full((1, mesh.face_count), 2.0),))
