@@ -8,7 +8,8 @@ Both trade accuracy or robustness for time on top of :func:`fitting.fit`, withou
   information, and
 
       target_c = mean(target),   normal_c = mean(normal) / |mean(normal)|,
-      position_c = mean(position),   albedo_c = mean(albedo),   w_c = mean(w)
+      position_c = mean(position),   albedo_c = mean(albedo),   w_c = mean(w),
+      V_c = mean(V)  (per light, a given visibility: the block's lit fraction)
 
   over the block: what a camera with ``f``-times larger pixels records, shaded at the block's
   mean geometry. Shading is nonlinear in the geometry, so the coarse problem's optimum is
@@ -19,7 +20,8 @@ Both trade accuracy or robustness for time on top of :func:`fitting.fit`, withou
 * :func:`fit_pyramid` fits the levels ``levels = (4, 2, 1)`` in turn, each warm-started from the
   scene the previous level fitted: the coarse levels are cheap (1/16 and 1/4 of the pixels) and
   take the solver most of the way; the last, full-resolution level removes their bias.
-* :func:`subsample` keeps a uniformly random fraction of the informative pixels (a new mask),
+* :func:`subsample` keeps a uniformly random fraction of the informative pixels (a new mask;
+  a given visibility is kept as it is),
   so every solver step shades and differentiates ``fraction`` of them. On exact data the
   optimum is unchanged; with noise the standard errors grow by about ``1 / sqrt(fraction)``.
 """
@@ -49,12 +51,22 @@ def _informative(o: Observation) -> np.ndarray:
     return np.any(np.asarray(o.scale) != 0, axis=-1)
 
 
-def _rebuild(o: Observation, gbuffer: dl.GBuffer, target, scale, valid) -> Observation:
-    """An :class:`Observation` with new arrays and the same lights and eye."""
+def _rebuild(o: Observation, gbuffer: dl.GBuffer, target, scale, valid,
+             visibility=None) -> Observation:
+    """An :class:`Observation` with new arrays (``visibility``: one (N_i, *b) array or None per
+    module, on the new samples) and the same lights and eye."""
     scale = np.asarray(scale, np.float64)
     return Observation(gbuffer, np.asarray(target), mask=np.asarray(valid, bool),
                        weight=np.where(valid[..., None], scale * scale, 0.0), lights=o.lights,
-                       eye=np.asarray(o.eye))
+                       eye=np.asarray(o.eye), visibility=visibility)
+
+
+def _per_light(visibility, reduce):
+    """Each (N, H, W) visibility through ``reduce`` of (H, W, N) arrays (None kept)."""
+    if visibility is None:
+        return None
+    return tuple(None if v is None else np.moveaxis(
+        reduce(np.moveaxis(np.asarray(v, np.float64), 0, -1)), -1, 0) for v in visibility)
 
 
 def _same_container(original, observations: tuple[Observation, ...]):
@@ -95,11 +107,12 @@ def _downsample_one(o: Observation, f: int, method: str, where: str) -> Observat
     target = np.asarray(o.target, np.float64)
     scale = np.asarray(o.scale, np.float64)
     if f == 1:
-        out = dict(arrays, target=target, scale=scale, valid=valid)
+        out = dict(arrays, target=target, scale=scale, valid=valid, visibility=o.visibility)
     elif method == "nearest":
         pick = lambda x: None if x is None else x[f // 2::f, f // 2::f][:h // f, :w // f]
         out = {k: pick(v) for k, v in arrays.items()}
-        out.update(target=pick(target), scale=pick(scale), valid=pick(valid))
+        out.update(target=pick(target), scale=pick(scale), valid=pick(valid),
+                   visibility=_per_light(o.visibility, pick))
     else:
         mean = lambda x: None if x is None else _blocks(x, f).mean(axis=2)
         cvalid = _blocks(valid, f).all(axis=2)
@@ -110,7 +123,9 @@ def _downsample_one(o: Observation, f: int, method: str, where: str) -> Observat
         out = {"normal": normal, "position": mean(arrays["position"]),
                "albedo": mean(arrays["albedo"]), "target": mean(target),
                # sqrt(mean(w)) with w = scale^2 inside the block
-               "scale": np.sqrt(mean(scale * scale)), "valid": cvalid}
+               "scale": np.sqrt(mean(scale * scale)), "valid": cvalid,
+               # a block's shadows average to a soft V (the shadowed fraction of its pixels)
+               "visibility": _per_light(o.visibility, mean)}
     if not np.any(out["valid"]):
         raise ValueError(
             f"factor: at {f} no coarse pixel of {where} is fully inside its mask; use a smaller "
@@ -119,7 +134,7 @@ def _downsample_one(o: Observation, f: int, method: str, where: str) -> Observat
     cast = lambda x: None if x is None else jnp.asarray(x, dtype)
     coarse_gb = dl.GBuffer(normal=cast(out["normal"]), position=cast(out["position"]),
                            albedo=cast(out["albedo"]), mask=out["valid"])
-    return _rebuild(o, coarse_gb, out["target"], out["scale"], out["valid"])
+    return _rebuild(o, coarse_gb, out["target"], out["scale"], out["valid"], out["visibility"])
 
 
 def downsample(observations, factor: int, *, method: str = "mean"):
@@ -186,7 +201,8 @@ def subsample(observations, fraction: float, *, seed: int = 0):
         k = max(1, int(round(fraction * where.size)))
         keep = np.zeros(valid.size, bool)
         keep[rng.choice(where, size=k, replace=False)] = True
-        out.append(_rebuild(o, o.gbuffer, o.target, o.scale, keep.reshape(valid.shape)))
+        out.append(_rebuild(o, o.gbuffer, o.target, o.scale, keep.reshape(valid.shape),
+                            o.visibility))
     return _same_container(observations, tuple(out))
 
 

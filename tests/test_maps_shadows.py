@@ -129,8 +129,9 @@ def test_maps_recovered_with_visibility_and_biased_without(float64, kind):
     data constrain to 1e-5 (the tolerance it reaches without shadows, tests/test_maps.py);
     the conditioning counts only the images whose light reaches the pixel. Where one light
     alone reaches a pixel (ONE_LIGHT) its one image cannot separate kd, ks and shininess: not
-    constrained; where none does (DARK) nothing is learnt (sigma_min = 0) and the start is
-    kept. The same fit without the visibility is pulled off on the shadowed pixels."""
+    constrained (the image and kd's differences between channels are recovered, nothing
+    else); where none does (DARK) nothing is learnt (sigma_min = 0) and the start is kept.
+    The same fit without the visibility is pulled off on the shadowed pixels."""
     prob = _problem()
     n, (h, w) = LIGHTS, prob.gbuffer.shape
     vis = _visibility(kind, n, h, w)
@@ -156,6 +157,16 @@ def test_maps_recovered_with_visibility_and_biased_without(float64, kind):
         one[ONE_LIGHT], dark[DARK] = True, True
         assert np.all(lit_ref[one] == 1) and np.all(np.asarray(res.lit_images)[one] == 1)
         assert not np.any(np.asarray(res.constrained)[one | dark])
+        # What one image of a grey light recovers: the image itself, and the differences of
+        # kd between the colour channels (I_c = a kd_c + b with the offset b = ambient +
+        # specular shared by the channels and a = Att I_d N.L known); not kd, ks, shininess.
+        fitted = render_images(res.scene, res.gbuffer, visibility=res.visibility)
+        np.testing.assert_allclose(np.asarray(fitted[2])[one], np.asarray(targets[2])[one],
+                                   rtol=0, atol=1e-10)
+        kd, kd_true = np.asarray(res.params[0])[one], np.asarray(prob.scene.material.kd)[one]
+        np.testing.assert_allclose(np.diff(kd, axis=-1), np.diff(kd_true, axis=-1), rtol=0,
+                                   atol=1e-8)
+        assert err[one].min() > 0.1
         assert np.all(np.asarray(res.sigma_min)[dark] == 0)
         for fitted, start in zip(res.params, FREE(prob.initial), strict=True):
             np.testing.assert_array_equal(np.asarray(fitted)[dark], np.asarray(start)[dark])

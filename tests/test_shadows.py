@@ -384,3 +384,35 @@ def test_fit_with_shadows_recomputed_for_gouraud_and_flat(shading):
         np.testing.assert_allclose(got.diffuse[0], [0.9, 0.8, 0.7], rtol=0, atol=1e-5)
         final_v = dl.visibility(mesh, result.scene, frags, camera, shading=shading)
         np.testing.assert_array_equal(np.asarray(final_v[0]), np.asarray(true_v[0]))
+
+
+@pytest.mark.slow
+def test_downsample_and_subsample_carry_the_visibility():
+    """fitting.downsample averages a given visibility over the blocks ("mean") or picks it with
+    the pixels ("nearest"); subsample keeps it: the coarse observation renders with it, and a
+    fit of kd on subsampled pixels recovers kd exactly only because V came along."""
+    import fitting
+
+    with enable_x64(True):
+        scene, gbuffer = ref.random_case(5, SHAPE, point=(2,), directional=(), spot=(),
+                                         fog=False, maps=False)
+        s, g = to_dl(scene, gbuffer)
+        rng = np.random.default_rng(1)
+        vis = (rng.uniform(size=(2,) + SHAPE) > 0.4).astype(np.float64)
+        target = dl.shade(s, g, visibility=(jnp.asarray(vis),))
+        obs = fitting.Observation(g, target, visibility=(vis,))
+        h, w = SHAPE[0] // 2, SHAPE[1] // 2
+        blocks = vis[:, :2 * h, :2 * w].reshape(2, h, 2, w, 2).mean(axis=(2, 4))
+        coarse = fitting.downsample(obs, 2)
+        np.testing.assert_allclose(coarse.visibility[0], blocks, rtol=0, atol=1e-15)
+        assert 0 < np.mean((blocks > 0) & (blocks < 1))  # soft where a block is half lit
+        nearest = fitting.downsample(obs, 2, method="nearest")
+        np.testing.assert_array_equal(nearest.visibility[0], vis[:, 1::2, 1::2][:, :h, :w])
+        np.testing.assert_allclose(nearest.render(s), dl.shade(
+            s, nearest.gbuffer, visibility=(jnp.asarray(vis[:, 1::2, 1::2][:, :h, :w]),)),
+            rtol=0, atol=0)
+        few = fitting.subsample(obs, 0.5, seed=2)
+        np.testing.assert_array_equal(few.visibility[0], vis)
+        start = eqx.tree_at(lambda sc: sc.material.kd, s, s.material.kd * 0.7)
+        result = fitting.fit(start, few, lambda sc: sc.material.kd)
+        np.testing.assert_allclose(result.scene.material.kd, s.material.kd, rtol=1e-9)
