@@ -40,8 +40,9 @@ _SHADING_HELP = ("the shading model, where the lighting equation is evaluated on
                  "colour per face). Not the specular model (the scene file's specular, render's "
                  "--specular: Phong or Blinn-Phong highlights). Default: the scene file's mesh "
                  "entry's, else phong")
-_SHADOWS_HELP = ("cast shadows (Embree shadow rays from every pixel to every light; phong "
-                 "shading only); --no-shadows overrides a scene file's shadows = true")
+_SHADOWS_HELP = ("cast shadows (Embree shadow rays to every light from where the equation is "
+                 "evaluated: each pixel for phong, each vertex for gouraud, each face's centroid "
+                 "for flat); --no-shadows overrides a scene file's shadows = true")
 _CAMERA_HELP = ("the camera that sees the mesh: a .json/.toml file with the scene file's camera "
                 "table (width, height; eye + target [+ up], view_matrix or matrix_world; fov_y "
                 "in radians, K, or Blender's lens [+ sensor_width, ...]), or that table inline "
@@ -291,12 +292,6 @@ def _mesh_setup(args, scene_path: Path | None, data: dict | None, *, gbuffer_fla
     shading = args.shading or (file_mesh or {}).get("shading") or "phong"
     shadows = args.shadows if args.shadows is not None else bool(
         (file_mesh or {}).get("shadows"))
-    if shadows and shading != "phong":
-        if args.shadows:
-            raise BadInput(f"--shadows: shadows need --shading phong (the visibility is per "
-                           f"pixel), got {shading}")
-        raise BadInput(f"{scene_path}: mesh.shadows: shadows need phong shading (the visibility "
-                       f"is per pixel), got --shading {shading}; add --no-shadows")
     for camera, _ in pairs:
         _check_memory(camera.height, camera.width, "--camera")
     mesh = _read_mesh(path, mesh_where)

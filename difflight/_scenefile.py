@@ -42,7 +42,8 @@ The schema (version 1) mirrors the constructors, so every field round-trips exac
     # mesh = { file = "bunny.ply", shading = "gouraud", shadows = false }
     #   shading: the *shading model*, where the equation is evaluated: "phong" (Phong shading,
     #   per pixel), "gouraud" (per vertex), "flat" (per face); not the specular model above.
-    #   shadows: cast shadows (Embree shadow rays; "phong" shading only). Defaults "phong", false.
+    #   shadows: cast shadows (Embree shadow rays from the pixels, vertices or face centroids
+    #   the equation is evaluated at). Defaults "phong", false.
 
     [camera]                         # optional: the pinhole camera that sees the mesh
     width = 64                       # required: the image size in pixels
@@ -405,9 +406,6 @@ def mesh_spec_from_dict(value, *, base_dir=None, source: str | None = None,
     shadows = value.get("shadows")
     if shadows is not None and not isinstance(shadows, bool):
         _fail(source, _join(keypath, "shadows"), f"expected true or false, got {_kind(shadows)}")
-    if shadows and shading not in (None, "phong"):
-        _fail(source, _join(keypath, "shadows"), f"shadows need shading = \"phong\" (the "
-                                                  f"visibility is per pixel), got {shading!r}")
     return {"file": path, "shading": shading, "shadows": shadows}
 
 

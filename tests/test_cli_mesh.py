@@ -62,7 +62,8 @@ def _reference(scene, path, camera, shading="phong", shadows=False):
 
 
 @pytest.mark.parametrize("shading, shadows", [("phong", False), ("gouraud", False),
-                                              ("flat", False), ("phong", True)])
+                                              ("flat", False), ("phong", True),
+                                              ("gouraud", True), ("flat", True)])
 def test_render_mesh_equals_shade_mesh(files, tmp_path, shading, shadows):
     out = tmp_path / "r.npy"
     argv = ["render", "--scene", str(files / "s.toml"), "--mesh", str(files / "mesh.ply"),
@@ -72,7 +73,9 @@ def test_render_mesh_equals_shade_mesh(files, tmp_path, shading, shadows):
     expect = _reference(_scene(), files / "mesh.ply", _camera(), shading, shadows)
     assert image.shape == (H, W, 3) and 0.3 < np.mean(expect > 0) < 1  # the mesh and background
     np.testing.assert_allclose(image, expect, rtol=0, atol=0)
-    if shadows:  # the floor under the sphere is darker than without shadows
+    if shadows and shading == "phong":  # the floor under the sphere is darker without shadows
+        # (gouraud and flat: the floor's few vertices and faces are all lit; the shadows of the
+        # samples themselves are tested in tests/test_visibility.py)
         assert np.sum(expect < _reference(_scene(), files / "mesh.ply", _camera()) - 0.05) > 20
 
 
@@ -142,9 +145,9 @@ def test_flags_override_the_scene_files_entries(files, tmp_path, capsys):
     assert run("--shading", "flat", "--no-shadows", "-o", str(tmp_path / "b.npy")) == 0
     expect = _reference(_scene(), files / "mesh.ply", _camera(), "flat")
     np.testing.assert_array_equal(np.load(tmp_path / "b.npy"), expect)
-    assert run("--shading", "flat", "-o", str(tmp_path / "c.npy")) == 2  # the file's shadows
-    assert ("s.toml: mesh.shadows: shadows need phong shading (the visibility is per pixel), "
-            "got --shading flat; add --no-shadows") in capsys.readouterr().err
+    assert run("--shading", "flat", "-o", str(tmp_path / "c.npy")) == 0  # the file's shadows
+    expect = _reference(_scene(), files / "mesh.ply", _camera(), "flat", shadows=True)
+    np.testing.assert_array_equal(np.load(tmp_path / "c.npy"), expect)
     g = tmp_path / "g.npz"
     np.savez(g, normal=np.tile([0.0, 0.0, 1.0], (6, 8, 1)),
              position=np.tile([0.0, 0.0, -3.0], (6, 8, 1)))
@@ -319,8 +322,6 @@ _ZERO_FOV = json.dumps(dict(CAMERA, fov_y=0.0))
         (["render", "--mesh", "{d}/mesh.ply", "--gbuffer", "{d}/g.npz",
           "--camera", json.dumps(CAMERA)], "--mesh: a mesh option, not together with --gbuffer"),
         (["render", "--camera", json.dumps(CAMERA)], "--camera: needs a mesh"),
-        (["render", "--mesh", "{d}/mesh.ply", "--camera", json.dumps(CAMERA), "--shading",
-          "flat", "--shadows"], "--shadows: shadows need --shading phong"),
         (["render", "--mesh", "{d}/mesh.ply", "--camera", json.dumps(CAMERA), "--width", "8"],
          "--width/--height: the camera gives a mesh's image size"),
         (["fit", "{d}/s.toml", "--target", "{d}/t.npy", "--observation", "{d}/g.npz",
