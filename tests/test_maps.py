@@ -1,7 +1,7 @@
 """Tests of the per-pixel material-maps fit (fitting._maps, issue 8).
 
-Small problems (32 x 32, 4 images) in float64 through a local fixture. The references are
-independent of the library: the true maps of the built-in problem, the test suite's NumPy
+Small problems (32 x 32, 4 images) in float64 through the x64 fixture (conftest.py). The
+references are independent of the library: the true maps of the built-in problem, the test suite's NumPy
 renderer (``reference.shade_reference``) with finite differences for the per-pixel Jacobians,
 a dense ``jax.jacfwd`` Jacobian for the block structure, NumPy dense solves for the linear
 algebra, and ``scipy.optimize.least_squares`` per pixel for the noisy case.
@@ -30,15 +30,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FREE = lambda s: (s.material.kd, s.material.ks, s.material.shininess)  # noqa: E731
 FREE_LIGHTS = lambda s: (s.material.kd, s.material.ks, s.material.shininess,  # noqa: E731
                          s.lights[0].position)
-
-
-@pytest.fixture
-def float64():
-    """float64 for the test (set before any array is created), restored afterwards."""
-    old = bool(jax.config.read("jax_enable_x64"))
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", old)
 
 
 @functools.cache
@@ -128,7 +119,7 @@ def _relative_errors(params, truth):
 
 
 @pytest.mark.slow
-def test_block_jacobian_and_global_blocks_match_dense_jacobian(float64):
+def test_block_jacobian_and_global_blocks_match_dense_jacobian(x64):
     """The K comb JVPs give exactly each pixel's block (and zeros elsewhere), and the
     probe-based global couplings C, B, J_g^T r and J_g dg match a dense jax.jacfwd."""
     prob = maps_test_problem(6, 6, 3, light_offset=0.3, seed=1)
@@ -164,7 +155,7 @@ def test_block_jacobian_and_global_blocks_match_dense_jacobian(float64):
                                np.einsum("rhwg,g->rhw", jg, dg), rtol=1e-10, atol=1e-13)
 
 
-def test_arrow_solve_matches_dense_solve(float64):
+def test_arrow_solve_matches_dense_solve(x64):
     """Schur-complement solve of the block-arrow system against numpy.linalg.solve."""
     rng = np.random.default_rng(0)
     k, g, h, w = 5, 4, 3, 2
@@ -189,7 +180,7 @@ def test_arrow_solve_matches_dense_solve(float64):
     np.testing.assert_allclose(xg, ref[n:], rtol=1e-10, atol=1e-12)
 
 
-def test_extreme_eigenvalues_match_numpy(float64):
+def test_extreme_eigenvalues_match_numpy(x64):
     rng = np.random.default_rng(1)
     x = rng.standard_normal((4, 3, 12, 5)) * np.array([1, 1, 1e-2, 1, 3])
     a = np.einsum("hwrk,hwrl->hwkl", x, x)
@@ -206,7 +197,7 @@ def test_extreme_eigenvalues_match_numpy(float64):
 
 
 @pytest.mark.slow
-def test_maps_recovered_to_1e_5_in_float64(float64):
+def test_maps_recovered_to_1e_5_in_float64(x64):
     prob = _problem()
     sigma_ref, lit_ref = _ref_conditioning(prob)
     constrained = (sigma_ref > 1e-3) & (lit_ref >= 4)
@@ -226,7 +217,7 @@ def test_maps_recovered_to_1e_5_in_float64(float64):
 
 
 @pytest.mark.slow
-def test_never_lit_pixels_flagged_and_smoothness_fills_them(float64):
+def test_never_lit_pixels_flagged_and_smoothness_fills_them(x64):
     prob = _problem()
     unlit = _never_lit(prob)
     assert 3 <= unlit.sum() < 50
@@ -259,7 +250,7 @@ def test_never_lit_pixels_flagged_and_smoothness_fills_them(float64):
 
 
 @pytest.mark.slow
-def test_prior_and_tv_options(float64):
+def test_prior_and_tv_options(x64):
     """A prior pulls pixels without data exactly to the prior and leaves the others to their
     data; TV smoothness lowers the total cost F with every iteration (it converges slowly:
     see the module docstring)."""
@@ -283,7 +274,7 @@ def test_prior_and_tv_options(float64):
 
 
 @pytest.mark.slow
-def test_joint_maps_and_lights_recovered(float64):
+def test_joint_maps_and_lights_recovered(x64):
     prob = _problem(light_offset=0.2)
     true_pos = np.asarray(prob.scene.lights[0].position)
     start_err = np.abs(np.asarray(prob.initial.lights[0].position) - true_pos).max()
@@ -301,7 +292,7 @@ def test_joint_maps_and_lights_recovered(float64):
 
 
 @pytest.mark.slow
-def test_noisy_fit_no_worse_than_per_pixel_least_squares(float64):
+def test_noisy_fit_no_worse_than_per_pixel_least_squares(x64):
     """With noise, every pixel's fit is the float64 least-squares optimum of its own data:
     compared with scipy.optimize.least_squares per pixel (bounded, started at the truth),
     on the reference renderer, for a spread of constrained pixels."""
@@ -333,7 +324,7 @@ def test_noisy_fit_no_worse_than_per_pixel_least_squares(float64):
 
 
 @pytest.mark.slow
-def test_free_albedo_from_the_gbuffer(float64):
+def test_free_albedo_from_the_gbuffer(x64):
     """free=lambda s, g: (g.albedo, ...) fits the G-buffer's albedo instead of material.kd."""
     import difflight as dl
 
@@ -353,7 +344,7 @@ def test_free_albedo_from_the_gbuffer(float64):
     assert err.max(-1)[constrained].max() < 1e-5
 
 
-def test_render_images_per_light_matches_reference(float64):
+def test_render_images_per_light_matches_reference(x64):
     prob = _problem()
     images = np.asarray(render_images(prob.scene, prob.gbuffer))
     ref = _ref_images(prob, [np.asarray(x) for x in FREE(prob.scene)])
@@ -362,7 +353,7 @@ def test_render_images_per_light_matches_reference(float64):
 
 
 @pytest.mark.slow
-def test_combined_image_kd_only(float64):
+def test_combined_image_kd_only(x64):
     """images="combined": one image with all lights; kd alone (ks, shininess known) is then a
     linear, exactly determined problem at every lit pixel, and is recovered there."""
     import equinox as eqx
@@ -386,7 +377,7 @@ def test_combined_image_kd_only(float64):
 # ------------------------------------------------------------------------------------------
 
 
-def test_bad_input_is_rejected(float64):
+def test_bad_input_is_rejected(x64):
     prob = _problem()
     s, g, t = prob.initial, prob.gbuffer, prob.targets
     with pytest.raises(TypeError, match="scene"):
@@ -422,7 +413,7 @@ def test_bad_input_is_rejected(float64):
 
 
 @pytest.mark.slow
-def test_throw_on_max_steps(float64):
+def test_throw_on_max_steps(x64):
     prob = _problem()
     with pytest.raises(Exception, match="max_steps"):
         jax.block_until_ready(fit_maps(prob.initial, prob.gbuffer, prob.targets, free=FREE,

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -26,14 +25,6 @@ FREE_LIGHTS = lambda s: (s.material.kd, s.material.ks, s.material.shininess,  # 
 SIZE, LIGHTS = 24, 6
 ONE_LIGHT = (slice(20, 23), slice(16, 20))  # floor pixels only light 2 reaches
 DARK = (slice(20, 23), slice(2, 5))  # floor pixels no light reaches
-
-
-@pytest.fixture
-def float64():
-    old = bool(jax.config.read("jax_enable_x64"))
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", old)
 
 
 @functools.cache
@@ -124,7 +115,7 @@ def _relative_errors(params, truth):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["hard", "soft"])
-def test_maps_recovered_with_visibility_and_biased_without(float64, kind):
+def test_maps_recovered_with_visibility_and_biased_without(x64, kind):
     """Targets rendered with a given visibility: fit_maps with it recovers every pixel the
     data constrain to 1e-5 (the tolerance it reaches without shadows, tests/test_maps.py);
     the conditioning counts only the images whose light reaches the pixel. Where one light
@@ -177,7 +168,7 @@ def test_maps_recovered_with_visibility_and_biased_without(float64, kind):
 
 
 @pytest.mark.slow
-def test_maps_and_lights_recovered_with_visibility(float64):
+def test_maps_and_lights_recovered_with_visibility(x64):
     """The joint fit (light positions free, the Schur step) with a hard visibility."""
     prob = _problem(light_offset=0.2)
     n, (h, w) = LIGHTS, prob.gbuffer.shape
@@ -199,7 +190,7 @@ def test_maps_and_lights_recovered_with_visibility(float64):
 
 
 @pytest.mark.slow
-def test_jacobian_with_visibility_matches_finite_differences(float64):
+def test_jacobian_with_visibility_matches_finite_differences(x64):
     """The comb JVPs' per-pixel blocks (kd, ks, shininess) and the light-position probes of a
     problem with a soft visibility (hard zeros in places) against central differences of the
     reference renderer with the same V held fixed."""
@@ -246,7 +237,7 @@ def test_jacobian_with_visibility_matches_finite_differences(float64):
      r"fit_maps: visibility\[0\]: values must lie in \[0, 1\]; found NaN"),
     (lambda v: (v[0], v[0]), ValueError, r"fit_maps: visibility: expected 1 entries"),
 ])
-def test_bad_visibility_is_a_clear_error(float64, bad, error, match):
+def test_bad_visibility_is_a_clear_error(x64, bad, error, match):
     prob = maps_test_problem(6, 6, 3, seed=1)
     good = (jnp.asarray(_visibility("soft", 3, 6, 6)),)
     with pytest.raises(error, match=match):
