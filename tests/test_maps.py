@@ -1,10 +1,10 @@
 """Tests of the per-pixel material-maps fit (fitting._maps, issue 8).
 
 Small problems (32 x 32, 4 images) in float64 through the x64 fixture (conftest.py). The
-references are independent of the library: the true maps of the built-in problem, the test suite's NumPy
-renderer (``reference.shade_reference``) with finite differences for the per-pixel Jacobians,
-a dense ``jax.jacfwd`` Jacobian for the block structure, NumPy dense solves for the linear
-algebra, and ``scipy.optimize.least_squares`` per pixel for the noisy case.
+references are independent of the library: the true maps of the built-in problem, the test
+suite's NumPy renderer (``reference.shade_reference``) with finite differences for the
+per-pixel Jacobians, a dense ``jax.jacfwd`` Jacobian for the block structure, NumPy dense
+solves for the linear algebra, and ``scipy.optimize.least_squares`` per pixel for the noisy case.
 """
 
 from __future__ import annotations
