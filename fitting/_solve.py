@@ -166,6 +166,186 @@ def _postprocess(solver, fn, y, state, options, result):
     return y
 
 
+_RESULT_TREE = jtu.tree_structure(optx.RESULTS.successful)
+
+
+def _avals(xs) -> tuple:
+    """Shapes and dtypes (weak types aside) of arrays or abstract values."""
+    return tuple((tuple(x.shape), np.dtype(x.dtype)) for x in xs)
+
+
+def _result(value) -> Any:
+    """An ``optx.RESULTS`` item from its code (the exported programs return the code)."""
+    return jtu.tree_unflatten(_RESULT_TREE, [value])
+
+
+class _JitPrograms:
+    """The solve's programs, traced and compiled in this process (``eqx.filter_jit``)."""
+
+    def __init__(self, solver, fn, y0, options):
+        self.solver, self.fn, self.y0, self.options = solver, fn, y0, options
+
+    def init(self):
+        f_struct, aux_struct = jax.eval_shape(lambda: self.fn(self.y0, None))
+        return _init(self.solver, self.fn, self.y0, self.options, f_struct, aux_struct)
+
+    def step(self, y, state):
+        return _step(self.solver, self.fn, y, state, self.options)
+
+    def postprocess(self, y, state, result):
+        return _postprocess(self.solver, self.fn, y, state, self.options, result)
+
+
+class _FlatState:
+    """A solver state as its array leaves, for the exported programs (a program loaded from
+    disk has no Python structure for it); ``residual_and_jacobian()`` gives ``(r, J)`` at the
+    accepted point, as :func:`_jacobian_from_state` does for a whole state."""
+
+    def __init__(self, leaves, programs):
+        self.leaves, self._programs = tuple(leaves), programs
+
+    def residual_and_jacobian(self):
+        return self._programs.run("jacobian", *self.leaves)
+
+
+class _ExportedPrograms:
+    """The Gauss-Newton family's programs (init, step, postprocess, ``(r, J)`` from the state)
+    as ``jax.export`` programs on flat arrays, stored beside JAX's persistent cache
+    (``difflight._cache``): a process that finds them under their key skips tracing and
+    lowering; one that does not traces them once, as the jit path would, and stores them.
+    Either way it runs the exported programs, so a warm and a cold process compute the same.
+
+    The key is ``describe`` of the static inputs (solver, problem, options, the start's
+    shape); :class:`difflight._cache.NotDescribable` from it means: use :class:`_JitPrograms`.
+    """
+
+    NAMES = ("init", "step", "postprocess", "jacobian")
+
+    def __init__(self, solver, fn, y0, options):
+        from difflight import _cache
+
+        self._cache = _cache
+        dyn, self._static = eqx.partition((solver, fn, options), eqx.is_array)
+        self._base, self._base_tree = jtu.tree_flatten(dyn)
+        self.y0 = y0
+        parts = (_cache.describe(self._static), _cache.describe(self._base),
+                 _cache.describe(y0))
+        key = _cache.export_key(*parts)
+        if key is None:
+            raise _cache.NotDescribable("no persistent cache, or JAX settings that trace")
+        self._keys = {name: _cache.export_key(name, key) for name in self.NAMES}
+        self._calls: dict[str, Callable] = {}
+        self._state_tree = None  # (dynamic treedef, static part): known once init is traced
+
+    # -- tracing (only when a program is not on disk) -----------------------------------------
+
+    def _unflatten(self, base):
+        return eqx.combine(jtu.tree_unflatten(self._base_tree, list(base)), self._static)
+
+    def _state(self, leaves):
+        tree, static = self._state_tree
+        return eqx.combine(jtu.tree_unflatten(tree, list(leaves)), static)
+
+    def _flatten_state(self, state, record: bool):
+        dyn, static = eqx.partition(state, eqx.is_array)
+        leaves, tree = jtu.tree_flatten(dyn)
+        if record:
+            self._state_tree = (tree, static)
+        elif tree != self._state_tree[0]:
+            raise self._cache.NotDescribable("the solver state changed structure in a step")
+        return leaves
+
+    def _flat(self, name):
+        nb = len(self._base)
+
+        def init(*flat):
+            solver, fn, options = self._unflatten(flat[:nb])
+            y = flat[nb]
+            f_struct, aux_struct = jax.eval_shape(lambda: fn(y, None))
+            state, terminate, result = _init.__wrapped__(solver, fn, y, options, f_struct,
+                                                         aux_struct)
+            return (*self._flatten_state(state, True), terminate, result._value)
+
+        def step(*flat):
+            solver, fn, options = self._unflatten(flat[:nb])
+            y, state = flat[nb], self._state(flat[nb + 1:])
+            new_y, new_state, terminate, result, loss = _step.__wrapped__(solver, fn, y, state,
+                                                                          options)
+            return (new_y, *self._flatten_state(new_state, False), terminate, result._value,
+                    loss)
+
+        def postprocess(*flat):
+            solver, fn, options = self._unflatten(flat[:nb])
+            y, state, result = flat[nb], self._state(flat[nb + 1:-1]), _result(flat[-1])
+            return _postprocess.__wrapped__(solver, fn, y, state, options, result)
+
+        def jacobian(*flat):
+            return _jacobian_from_state.__wrapped__(self._state(flat))
+
+        return {"init": init, "step": step, "postprocess": postprocess,
+                "jacobian": jacobian}[name]
+
+    def _load(self, base_avals) -> bool:
+        """All four programs from disk, if all are there and fit together (else none)."""
+        loaded = {name: self._cache.load_exported(self._keys[name]) for name in self.NAMES}
+        if any(e is None for e in loaded.values()):
+            return False
+        state = _avals(loaded["init"].out_avals[:-2])
+        want = {"init": base_avals + _avals(loaded["init"].in_avals[len(base_avals):]),
+                "step": base_avals + _avals(loaded["init"].in_avals[-1:]) + state,
+                "postprocess": None, "jacobian": state}
+        want["postprocess"] = want["step"] + _avals(loaded["init"].out_avals[-1:])
+        for name, exported in loaded.items():
+            if _avals(exported.in_avals) != want[name]:
+                import warnings
+
+                warnings.warn(f"exported program {self._keys[name]}: its inputs do not fit the "
+                              "others'; tracing them instead", UserWarning, stacklevel=3)
+                return False
+        self._calls = {name: jax.jit(e.call) for name, e in loaded.items()}
+        return True
+
+    def run(self, name, *args):
+        call = self._calls.get(name)
+        if call is None:  # traced in this process (init first), then stored
+            from jax import export
+
+            exported = export.export(jax.jit(self._flat(name)))(*args)
+            self._cache.save_exported(self._keys[name], exported)
+            call = self._calls[name] = jax.jit(exported.call)
+        return call(*args)
+
+    # -- the interface of _JitPrograms ---------------------------------------------------------
+
+    def init(self):
+        args = (*self._base, self.y0)
+        if not self._calls and not self._load(_avals(self._base)):
+            self._calls = {}
+        *state, terminate, result = self.run("init", *args)
+        return _FlatState(state, self), terminate, _result(result)
+
+    def step(self, y, state):
+        new_y, *rest = self.run("step", *self._base, y, *state.leaves)
+        *new_state, terminate, result, loss = rest
+        return new_y, _FlatState(new_state, self), terminate, _result(result), loss
+
+    def postprocess(self, y, state, result):
+        return self.run("postprocess", *self._base, y, *state.leaves, result._value)
+
+
+def _programs(solver, fn, y0, options):
+    """:class:`_ExportedPrograms` where they apply (a Gauss-Newton-family solver, the persistent
+    cache on, inputs a key can describe), else :class:`_JitPrograms`."""
+    from difflight import _cache
+
+    if isinstance(solver, optx.AbstractGaussNewton) and _cache.active_cache_dir() is not None:
+        try:
+            return _ExportedPrograms(solver, fn, y0, options)
+        except _cache.NotDescribable:
+            pass
+    return _JitPrograms(solver, fn, y0, options)
+
+
 class _CompileClock:
     """Seconds JAX spends tracing, lowering and compiling while the block runs.
 
@@ -246,15 +426,15 @@ def iterate(solver, fn, y0, *, max_steps: int, options: dict | None = None, prog
     """
     options = {} if options is None else dict(options)
     show = _progress_printer(progress)
-    f_struct, aux_struct = jax.eval_shape(lambda: fn(y0, None))
+    programs = _programs(solver, fn, y0, options)
     losses, times = [], []
     with _CompileClock() as clock:
         t0 = time.perf_counter()
-        state, terminate, result = _init(solver, fn, y0, options, f_struct, aux_struct)
+        state, terminate, result = programs.init()
         y, steps = y0, 0
         while (not bool(terminate) and bool(result == optx.RESULTS.successful)
                and steps < max_steps):
-            y, state, terminate, result, loss = _step(solver, fn, y, state, options)
+            y, state, terminate, result, loss = programs.step(y, state)
             steps += 1
             now = time.perf_counter() - t0 - clock.total
             losses.append(float(loss))
@@ -265,7 +445,7 @@ def iterate(solver, fn, y0, *, max_steps: int, options: dict | None = None, prog
                 observer(steps, y, losses[-1], now)
         if bool(result == optx.RESULTS.successful) and not bool(terminate):
             result = optx.RESULTS.nonlinear_max_steps_reached
-        y = _postprocess(solver, fn, y, state, options, result)
+        y = programs.postprocess(y, state, result)
         jax.block_until_ready(y)
         wall = time.perf_counter() - t0 - clock.total
     history = History(loss=np.asarray(losses), time=np.asarray(times))
@@ -307,6 +487,8 @@ def _start(problem: Problem):
 def _residual_and_jacobian(problem: Problem, u, state=None):
     """``(r, J)`` at ``u``, read from the solver state when it holds them (saves compiling a
     second Jacobian program), else computed."""
+    if isinstance(state, _FlatState):
+        return state.residual_and_jacobian()
     f_info = getattr(state, "f_info", None)
     if isinstance(f_info, optx.FunctionInfo.ResidualJac):
         return _jacobian_from_state(state)
