@@ -42,7 +42,7 @@ def _accepted() -> tuple[tuple[str, object], ...]:
     """The preferred options if this jax/XLA knows them (one tiny compile, once), else none."""
     try:
         jax.jit(lambda x: x + 1, compiler_options=dict(_PREFERRED)).lower(
-            jnp.zeros((), jnp.float32)).compile()
+            jax.ShapeDtypeStruct((), jnp.float32)).compile()  # (no eager zeros to transfer)
     except Exception:  # an older XLA without the option, or a backend that rejects it
         return ()
     return tuple(_PREFERRED.items())

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
@@ -87,7 +88,10 @@ def demo_problem(size: int = 96, seed: int = 0, dtype=jnp.float32):
             break
     else:  # pragma: no cover - a 20-30 % perturbation of (0.35, 0.6) is ordered most draws
         raise RuntimeError("could not draw an ordered spot cone")
-    start = eqx.tree_at(DEMO_FREE, truth, tuple(jnp.asarray(x, dtype) for x in new))
+    # device_put of host arrays cast by NumPy: the same values as jnp.asarray(x, dtype), without
+    # compiling a conversion program per shape.
+    start = eqx.tree_at(DEMO_FREE, truth, tuple(jax.device_put(np.asarray(x, jnp.dtype(dtype)))
+                                               for x in new))
     return truth, start, gbuffer, DEMO_FREE
 
 
@@ -182,7 +186,8 @@ def run_demo(output="difflight-demo", size: int = 96, seed: int = 0,
     _plot(out / "convergence.png", result.history, overwrite=overwrite)
     data = result.to_json(truth)
     data["demo"] = {"width": w, "height": h, "seed": seed, "dtype": "float32",
-                    "image_max_abs_error": float(jnp.max(jnp.abs(fitted_image - target))),
+                    "image_max_abs_error": float(np.max(np.abs(  # on the host, same value
+                        np.asarray(fitted_image) - np.asarray(target)))),
                     "total_seconds": time.perf_counter() - t_start}
     with io.atomic_write(out / "report.json", overwrite=overwrite) as tmp:
         tmp.write_text(json.dumps(data, indent=2) + "\n")

@@ -96,8 +96,9 @@ def make_solver(solver: str | Any, rtol: float, atol: float, *, learning_rate: f
             f"{type(solver).__name__}")
     normal = lx.Normal(lx.Cholesky())
     # As arrays, the tolerances are traced leaves of the solver: a new value reuses the compiled
-    # solve (Python floats would be static, one compilation per value).
-    rtol, atol = jnp.asarray(rtol), jnp.asarray(atol)
+    # solve (Python floats would be static, one compilation per value). device_put gives the
+    # same (weakly typed) arrays as jnp.asarray without compiling a program for the transfer.
+    rtol, atol = jax.device_put(rtol), jax.device_put(atol)
     if solver == "lm":
         return optx.LevenbergMarquardt(rtol, atol, linear_solver=normal)
     if solver == "gn":
@@ -175,8 +176,10 @@ def _avals(xs) -> tuple:
 
 
 def _result(value) -> Any:
-    """An ``optx.RESULTS`` item from its code (the exported programs return the code)."""
-    return jtu.tree_unflatten(_RESULT_TREE, [value])
+    """An ``optx.RESULTS`` item from its code (the exported programs return the code), held on
+    the host: comparing it (``result == optx.RESULTS.successful``) is a NumPy comparison, not
+    an eager JAX op that would compile a program of its own."""
+    return jtu.tree_unflatten(_RESULT_TREE, [np.asarray(value)])
 
 
 class _JitPrograms:
@@ -276,7 +279,8 @@ class _ExportedPrograms:
 
         def postprocess(*flat):
             solver, fn, options = self._unflatten(flat[:nb])
-            y, state, result = flat[nb], self._state(flat[nb + 1:-1]), _result(flat[-1])
+            y, state = flat[nb], self._state(flat[nb + 1:-1])
+            result = jtu.tree_unflatten(_RESULT_TREE, [flat[-1]])
             return _postprocess.__wrapped__(solver, fn, y, state, options, result)
 
         def jacobian(*flat):
@@ -482,6 +486,72 @@ def _finish(problem: Problem, u):
 @eqx.filter_jit
 def _start(problem: Problem):
     return problem.u0()
+
+
+_PROBLEM_PROGRAMS: dict[str, Callable] = {}
+
+
+def _problem_program(name: str, body: Callable, problem: Problem, *arrays):
+    """``body(problem, *arrays)`` (a tuple of arrays) as an exported program stored beside the
+    persistent cache (as :class:`_ExportedPrograms` does for the solver), or ``None`` where
+    that does not apply (cache off, a problem a key cannot describe): then the caller jits."""
+    from difflight import _cache
+
+    if _cache.active_cache_dir() is None:
+        return None
+    dyn, static = eqx.partition(problem, eqx.is_array)
+    leaves, tree = jtu.tree_flatten(dyn)
+    try:
+        key = _cache.export_key(name, _cache.describe(static), _cache.describe(leaves),
+                                _cache.describe(list(arrays)))
+    except _cache.NotDescribable:
+        return None
+    if key is None:
+        return None
+    args = (*leaves, *arrays)
+    call = _PROBLEM_PROGRAMS.get(key)
+    if call is None:
+        from jax import export
+
+        exported = _cache.load_exported(key)
+        if exported is not None and _avals(exported.in_avals) != _avals(args):
+            _warnings.warn(f"exported program {key}: its inputs do not fit; tracing it instead",
+                           UserWarning, stacklevel=3)
+            exported = None
+        if exported is None:
+            def flat(*xs):
+                p = eqx.combine(jtu.tree_unflatten(tree, list(xs[:len(leaves)])), static)
+                return tuple(body(p, *xs[len(leaves):]))
+
+            exported = export.export(jax.jit(flat))(*args)
+            _cache.save_exported(key, exported)
+        call = _PROBLEM_PROGRAMS[key] = jax.jit(exported.call)
+    return call(*args)
+
+
+def _start_body(problem: Problem):
+    return (problem.u0(),)
+
+
+def _finish_body(problem: Problem, u):
+    g = jax.jacfwd(_natural_flat, argnums=1)(problem, u)
+    return (*problem.natural(u), g, _natural_flat(problem, u))
+
+
+def _start_any(problem: Problem):
+    """:func:`_start`, from an exported program where one applies (no tracing when stored)."""
+    out = _problem_program("start", _start_body, problem)
+    return _start(problem) if out is None else out[0]
+
+
+def _finish_any(problem: Problem, u):
+    """:func:`_finish`, from an exported program where one applies; the scene is assembled on
+    the host from the free leaves' natural values (``Problem._scene_from``)."""
+    out = _problem_program("finish", _finish_body, problem, u)
+    if out is None:
+        return _finish(problem, u)
+    *natural, g, x = out
+    return problem._scene_from(natural), list(natural), g, x
 
 
 def _residual_and_jacobian(problem: Problem, u, state=None):
@@ -912,7 +982,7 @@ def fit(
     check_settings(rtol=rtol, atol=atol, learning_rate=learning_rate)
     problem = make_problem(scene, observations, free, constraints=constraints,
                            jacobian=jacobian, buckets=buckets)
-    u0 = _start(problem)
+    u0 = _start_any(problem)
     tol = default_tolerance(u0.dtype)
     rtol = tol if rtol is None else float(rtol)
     atol = tol if atol is None else float(atol)
@@ -925,7 +995,7 @@ def fit(
     if throw and not bool(result == optx.RESULTS.successful):
         raise FitError(f"fit: the {name} solve did not succeed after {steps} steps: "
                        f"{optx.RESULTS[result]} (pass throw=False to get the result anyway)")
-    finish = _finish(problem, u)
+    finish = _finish_any(problem, u)
     fitted_scene, fitted, _, _ = finish
     stderr_flat, msgs, cond, sigma, rss, reachable = analyse(
         problem, u, rtol=identifiability_rtol, state=state if steps else None, finish=finish)

@@ -70,8 +70,9 @@ def test_cache_across_processes(tmp_path):
     assert off["folder"] is None and off["hits"] == 0
     assert cold["folder"] == str(folder) and cold["requests"] > 5
     assert cold["hits"] < cold["requests"] // 2 and any(folder.iterdir())
-    # Every program the second process needs comes from the cache ...
-    assert warm["requests"] == cold["requests"] and warm["hits"] == warm["requests"]
+    # Every program the second process needs comes from the cache (it needs fewer: the eager
+    # constants made while tracing the solver programs that the first process exported) ...
+    assert 0 < warm["requests"] <= cold["requests"] and warm["hits"] == warm["requests"]
     # ... and the numbers are the same, bit for bit, with and without it.
     for key in ("image", "kd"):
         assert off[key] == cold[key] == warm[key], key
