@@ -238,6 +238,7 @@ class _ExportedPrograms:
             raise _cache.NotDescribable("no persistent cache, or JAX settings that trace")
         self._keys = {name: _cache.export_key(name, key) for name in self.NAMES}
         self._calls: dict[str, Callable] = {}
+        self._inputs, self._jit = (solver, fn, y0, options), None  # _jit: the fallback
         self._state_tree = None  # (dynamic treedef, static part): known once init is traced
 
     # -- tracing (only when a program is not on disk) -----------------------------------------
@@ -309,31 +310,53 @@ class _ExportedPrograms:
         self._calls = {name: jax.jit(e.call) for name, e in loaded.items()}
         return True
 
-    def run(self, name, *args):
-        call = self._calls.get(name)
-        if call is None:  # traced in this process (init first), then stored
-            from jax import export
+    def _export_all(self, args) -> None:
+        """Trace and export the four programs (init first: its trace gives the state's
+        structure; the others from abstract inputs), store them, and use them."""
+        from jax import export
 
-            exported = export.export(jax.jit(self._flat(name)))(*args)
-            self._cache.save_exported(self._keys[name], exported)
-            call = self._calls[name] = jax.jit(exported.call)
-        return call(*args)
+        def spec(a):
+            return jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type)
+
+        init = export.export(jax.jit(self._flat("init")))(*args)
+        state = [spec(a) for a in init.out_avals[:-2]]
+        inputs = {"init": args, "step": (*args, *state),
+                  "postprocess": (*args, *state, spec(init.out_avals[-1])), "jacobian": state}
+        exported = {"init": init}
+        for name in self.NAMES[1:]:
+            exported[name] = export.export(jax.jit(self._flat(name)))(*inputs[name])
+        for e in exported.values():
+            e.serialize()  # (raises here, before anything is stored, if it cannot)
+        for name, e in exported.items():
+            self._cache.save_exported(self._keys[name], e)
+        self._calls = {name: jax.jit(e.call) for name, e in exported.items()}
+
+    def run(self, name, *args):
+        return self._calls[name](*args)
 
     # -- the interface of _JitPrograms ---------------------------------------------------------
 
     def init(self):
         args = (*self._base, self.y0)
         if not self._calls and not self._load(_avals(self._base)):
-            self._calls = {}
+            try:
+                self._export_all(args)
+            except Exception:  # noqa: BLE001 - not exportable (e.g. a host callback): jit
+                self._jit = _JitPrograms(*self._inputs)
+                return self._jit.init()
         *state, terminate, result = self.run("init", *args)
         return _FlatState(state, self), terminate, _result(result)
 
     def step(self, y, state):
+        if self._jit is not None:
+            return self._jit.step(y, state)
         new_y, *rest = self.run("step", *self._base, y, *state.leaves)
         *new_state, terminate, result, loss = rest
         return new_y, _FlatState(new_state, self), terminate, _result(result), loss
 
     def postprocess(self, y, state, result):
+        if self._jit is not None:
+            return self._jit.postprocess(y, state, result)
         return self.run("postprocess", *self._base, y, *state.leaves, result._value)
 
 
@@ -426,7 +449,10 @@ def iterate(solver, fn, y0, *, max_steps: int, options: dict | None = None, prog
     every step with the (device) iterate, e.g. to record the path (benchmarks/solvers.py).
 
     Returns ``(y, state, result, steps, history, wall_time, compile_time)``; ``wall_time``
-    excludes the compile time measured by ``jax.monitoring``.
+    excludes the compile time measured by ``jax.monitoring``. With the persistent compilation
+    cache on and a Gauss-Newton-family solver the programs are exported ones
+    (:class:`_ExportedPrograms`) and ``state`` is only the state's array leaves
+    (:class:`_FlatState`).
     """
     options = {} if options is None else dict(options)
     show = _progress_printer(progress)
@@ -509,6 +535,8 @@ def _problem_program(name: str, body: Callable, problem: Problem, *arrays):
     if key is None:
         return None
     args = (*leaves, *arrays)
+    if key in _PROBLEM_PROGRAMS and _PROBLEM_PROGRAMS[key] is None:
+        return None  # could not be exported in this process
     call = _PROBLEM_PROGRAMS.get(key)
     if call is None:
         from jax import export
@@ -523,7 +551,12 @@ def _problem_program(name: str, body: Callable, problem: Problem, *arrays):
                 p = eqx.combine(jtu.tree_unflatten(tree, list(xs[:len(leaves)])), static)
                 return tuple(body(p, *xs[len(leaves):]))
 
-            exported = export.export(jax.jit(flat))(*args)
+            try:
+                exported = export.export(jax.jit(flat))(*args)
+                exported.serialize()
+            except Exception:  # noqa: BLE001 - not exportable (e.g. a host callback): jit
+                _PROBLEM_PROGRAMS[key] = None
+                return None
             _cache.save_exported(key, exported)
         call = _PROBLEM_PROGRAMS[key] = jax.jit(exported.call)
     return call(*args)

@@ -40,6 +40,11 @@ import difflight as dl
 import fitting
 
 dl.enable_compilation_cache()
+if len(sys.argv) > 2 and sys.argv[2] == "unexportable":  # as if a program had a host callback
+    from jax import export
+    def refuse(*args, **kwargs):
+        raise ValueError("cannot export")
+    export.export = refuse
 gbuffer = dl.scenes.sphere_on_plane(12, 16)
 scene = dl.scenes.demo_scene()
 image = np.asarray(dl.shade(scene, gbuffer, nonfinite="mask"))
@@ -63,12 +68,12 @@ SOLVER_PROGRAMS = {"_init", "_step", "_postprocess", "_jacobian_from_state", "in
                    "postprocess", "jacobian"}
 
 
-def _run(cache, solver="lm") -> tuple[dict, str]:
+def _run(cache, solver="lm", *extra) -> tuple[dict, str]:
     env = dict(os.environ, DIFFLIGHT_CACHE_DIR=str(cache), PYTHONPATH=str(ROOT),
                JAX_PLATFORMS="cpu")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, solver], env=env, capture_output=True,
-                          text=True, timeout=600, cwd=ROOT)
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, solver, *extra], env=env,
+                          capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
 
@@ -128,6 +133,17 @@ def test_minimisers_keep_the_jit_path(tmp_path):
     assert not (tmp_path / "c" / "difflight-exported").exists()
     assert {"_init", "_step"} <= _traced_solver(warm)
     assert _numbers(off) == _numbers(warm)
+
+
+@pytest.mark.slow
+def test_a_program_that_cannot_be_exported_keeps_the_jit_path(tmp_path):
+    """If jax.export refuses (as for a program with a host callback), the fit runs the jit
+    path, stores nothing and gives the numbers of the cache-off run."""
+    off, _ = _run("off")
+    refused, err = _run(tmp_path / "c", "lm", "unexportable")
+    assert not list((tmp_path / "c").glob("difflight-exported/*.bin"))
+    assert {"_init", "_step"} <= _traced_solver(refused)
+    assert _numbers(refused) == _numbers(off)
 
 
 @dataclasses.dataclass(frozen=True)
