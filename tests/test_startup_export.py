@@ -98,7 +98,7 @@ def test_exported_programs_across_processes(tmp_path):
     # The cache off traces the solver's programs; a cold cache traces them to export them ...
     assert {"_init", "_step"} <= _traced_solver(off)
     assert {"init", "step", "postprocess", "jacobian"} <= _traced_solver(cold)
-    assert len(list(exported.glob("*.bin"))) == 4
+    assert len(list(exported.glob("*.bin"))) == 6  # and fit's start and finish programs
     # ... and a warm process traces none of them.
     assert _traced_solver(warm) == set(), warm["traces"]
     assert "exported program" not in err_warm
@@ -127,10 +127,10 @@ def test_exported_programs_across_processes(tmp_path):
 @pytest.mark.slow
 def test_minimisers_keep_the_jit_path(tmp_path):
     """BFGS (not a Gauss-Newton solver) traces its programs as before, with the same numbers
-    with and without the cache, and stores no exported program."""
+    with and without the cache; only fit's start and finish programs are exported."""
     off, _ = _run("off", "bfgs")
     warm, _ = _run(tmp_path / "c", "bfgs")
-    assert not (tmp_path / "c" / "difflight-exported").exists()
+    assert len(list((tmp_path / "c").glob("difflight-exported/*.bin"))) == 2
     assert {"_init", "_step"} <= _traced_solver(warm)
     assert _numbers(off) == _numbers(warm)
 
