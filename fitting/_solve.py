@@ -96,8 +96,9 @@ def make_solver(solver: str | Any, rtol: float, atol: float, *, learning_rate: f
             f"{type(solver).__name__}")
     normal = lx.Normal(lx.Cholesky())
     # As arrays, the tolerances are traced leaves of the solver: a new value reuses the compiled
-    # solve (Python floats would be static, one compilation per value).
-    rtol, atol = jnp.asarray(rtol), jnp.asarray(atol)
+    # solve (Python floats would be static, one compilation per value). device_put gives the
+    # same (weakly typed) arrays as jnp.asarray without compiling a program for the transfer.
+    rtol, atol = jax.device_put(rtol), jax.device_put(atol)
     if solver == "lm":
         return optx.LevenbergMarquardt(rtol, atol, linear_solver=normal)
     if solver == "gn":
@@ -164,6 +165,212 @@ def _step(solver, fn, y, state, options):
 def _postprocess(solver, fn, y, state, options, result):
     y, _, _ = solver.postprocess(fn, y, None, None, options, state, _TAGS, result)
     return y
+
+
+_RESULT_TREE = jtu.tree_structure(optx.RESULTS.successful)
+
+
+def _avals(xs) -> tuple:
+    """Shapes and dtypes (weak types aside) of arrays or abstract values."""
+    return tuple((tuple(x.shape), np.dtype(x.dtype)) for x in xs)
+
+
+def _result(value) -> Any:
+    """An ``optx.RESULTS`` item from its code (the exported programs return the code), held on
+    the host: comparing it (``result == optx.RESULTS.successful``) is a NumPy comparison, not
+    an eager JAX op that would compile a program of its own."""
+    return jtu.tree_unflatten(_RESULT_TREE, [np.asarray(value)])
+
+
+class _JitPrograms:
+    """The solve's programs, traced and compiled in this process (``eqx.filter_jit``)."""
+
+    def __init__(self, solver, fn, y0, options):
+        self.solver, self.fn, self.y0, self.options = solver, fn, y0, options
+
+    def init(self):
+        f_struct, aux_struct = jax.eval_shape(lambda: self.fn(self.y0, None))
+        return _init(self.solver, self.fn, self.y0, self.options, f_struct, aux_struct)
+
+    def step(self, y, state):
+        return _step(self.solver, self.fn, y, state, self.options)
+
+    def postprocess(self, y, state, result):
+        return _postprocess(self.solver, self.fn, y, state, self.options, result)
+
+
+class _FlatState:
+    """A solver state as its array leaves, for the exported programs (a program loaded from
+    disk has no Python structure for it); ``residual_and_jacobian()`` gives ``(r, J)`` at the
+    accepted point, as :func:`_jacobian_from_state` does for a whole state."""
+
+    def __init__(self, leaves, programs):
+        self.leaves, self._programs = tuple(leaves), programs
+
+    def residual_and_jacobian(self):
+        return self._programs.run("jacobian", *self.leaves)
+
+
+class _ExportedPrograms:
+    """The Gauss-Newton family's programs (init, step, postprocess, ``(r, J)`` from the state)
+    as ``jax.export`` programs on flat arrays, stored beside JAX's persistent cache
+    (``difflight._cache``): a process that finds them under their key skips tracing and
+    lowering; one that does not traces them once, as the jit path would, and stores them.
+    Either way it runs the exported programs, so a warm and a cold process compute the same.
+
+    The key is ``describe`` of the static inputs (solver, problem, options, the start's
+    shape); :class:`difflight._cache.NotDescribable` from it means: use :class:`_JitPrograms`.
+    """
+
+    NAMES = ("init", "step", "postprocess", "jacobian")
+
+    def __init__(self, solver, fn, y0, options):
+        from difflight import _cache
+
+        self._cache = _cache
+        dyn, self._static = eqx.partition((solver, fn, options), eqx.is_array)
+        self._base, self._base_tree = jtu.tree_flatten(dyn)
+        self.y0 = y0
+        parts = (_cache.describe(self._static), _cache.describe(self._base),
+                 _cache.describe(y0))
+        key = _cache.export_key(*parts)
+        if key is None:
+            raise _cache.NotDescribable("no persistent cache, or JAX settings that trace")
+        self._keys = {name: _cache.export_key(name, key) for name in self.NAMES}
+        self._calls: dict[str, Callable] = {}
+        self._inputs, self._jit = (solver, fn, y0, options), None  # _jit: the fallback
+        self._state_tree = None  # (dynamic treedef, static part): known once init is traced
+
+    # -- tracing (only when a program is not on disk) -----------------------------------------
+
+    def _unflatten(self, base):
+        return eqx.combine(jtu.tree_unflatten(self._base_tree, list(base)), self._static)
+
+    def _state(self, leaves):
+        tree, static = self._state_tree
+        return eqx.combine(jtu.tree_unflatten(tree, list(leaves)), static)
+
+    def _flatten_state(self, state, record: bool):
+        dyn, static = eqx.partition(state, eqx.is_array)
+        leaves, tree = jtu.tree_flatten(dyn)
+        if record:
+            self._state_tree = (tree, static)
+        elif tree != self._state_tree[0]:
+            raise self._cache.NotDescribable("the solver state changed structure in a step")
+        return leaves
+
+    def _flat(self, name):
+        nb = len(self._base)
+
+        def init(*flat):
+            solver, fn, options = self._unflatten(flat[:nb])
+            y = flat[nb]
+            f_struct, aux_struct = jax.eval_shape(lambda: fn(y, None))
+            state, terminate, result = _init.__wrapped__(solver, fn, y, options, f_struct,
+                                                         aux_struct)
+            return (*self._flatten_state(state, True), terminate, result._value)
+
+        def step(*flat):
+            solver, fn, options = self._unflatten(flat[:nb])
+            y, state = flat[nb], self._state(flat[nb + 1:])
+            new_y, new_state, terminate, result, loss = _step.__wrapped__(solver, fn, y, state,
+                                                                          options)
+            return (new_y, *self._flatten_state(new_state, False), terminate, result._value,
+                    loss)
+
+        def postprocess(*flat):
+            solver, fn, options = self._unflatten(flat[:nb])
+            y, state = flat[nb], self._state(flat[nb + 1:-1])
+            result = jtu.tree_unflatten(_RESULT_TREE, [flat[-1]])
+            return _postprocess.__wrapped__(solver, fn, y, state, options, result)
+
+        def jacobian(*flat):
+            return _jacobian_from_state.__wrapped__(self._state(flat))
+
+        return {"init": init, "step": step, "postprocess": postprocess,
+                "jacobian": jacobian}[name]
+
+    def _load(self, base_avals) -> bool:
+        """All four programs from disk, if all are there and fit together (else none)."""
+        loaded = {name: self._cache.load_exported(self._keys[name]) for name in self.NAMES}
+        if any(e is None for e in loaded.values()):
+            return False
+        state = _avals(loaded["init"].out_avals[:-2])
+        want = {"init": base_avals + _avals(loaded["init"].in_avals[len(base_avals):]),
+                "step": base_avals + _avals(loaded["init"].in_avals[-1:]) + state,
+                "postprocess": None, "jacobian": state}
+        want["postprocess"] = want["step"] + _avals(loaded["init"].out_avals[-1:])
+        for name, exported in loaded.items():
+            if _avals(exported.in_avals) != want[name]:
+                import warnings
+
+                warnings.warn(f"exported program {self._keys[name]}: its inputs do not fit the "
+                              "others'; tracing them instead", UserWarning, stacklevel=3)
+                return False
+        self._calls = {name: jax.jit(e.call) for name, e in loaded.items()}
+        return True
+
+    def _export_all(self, args) -> None:
+        """Trace and export the four programs (init first: its trace gives the state's
+        structure; the others from abstract inputs), store them, and use them."""
+        from jax import export
+
+        def spec(a):
+            return jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type)
+
+        init = export.export(jax.jit(self._flat("init")))(*args)
+        state = [spec(a) for a in init.out_avals[:-2]]
+        inputs = {"init": args, "step": (*args, *state),
+                  "postprocess": (*args, *state, spec(init.out_avals[-1])), "jacobian": state}
+        exported = {"init": init}
+        for name in self.NAMES[1:]:
+            exported[name] = export.export(jax.jit(self._flat(name)))(*inputs[name])
+        for e in exported.values():
+            e.serialize()  # (raises here, before anything is stored, if it cannot)
+        for name, e in exported.items():
+            self._cache.save_exported(self._keys[name], e)
+        self._calls = {name: jax.jit(e.call) for name, e in exported.items()}
+
+    def run(self, name, *args):
+        return self._calls[name](*args)
+
+    # -- the interface of _JitPrograms ---------------------------------------------------------
+
+    def init(self):
+        args = (*self._base, self.y0)
+        if not self._calls and not self._load(_avals(self._base)):
+            try:
+                self._export_all(args)
+            except Exception:  # noqa: BLE001 - not exportable (e.g. a host callback): jit
+                self._jit = _JitPrograms(*self._inputs)
+                return self._jit.init()
+        *state, terminate, result = self.run("init", *args)
+        return _FlatState(state, self), terminate, _result(result)
+
+    def step(self, y, state):
+        if self._jit is not None:
+            return self._jit.step(y, state)
+        new_y, *rest = self.run("step", *self._base, y, *state.leaves)
+        *new_state, terminate, result, loss = rest
+        return new_y, _FlatState(new_state, self), terminate, _result(result), loss
+
+    def postprocess(self, y, state, result):
+        if self._jit is not None:
+            return self._jit.postprocess(y, state, result)
+        return self.run("postprocess", *self._base, y, *state.leaves, result._value)
+
+
+def _programs(solver, fn, y0, options):
+    """:class:`_ExportedPrograms` where they apply (a Gauss-Newton-family solver, the persistent
+    cache on, inputs a key can describe), else :class:`_JitPrograms`."""
+    from difflight import _cache
+
+    if isinstance(solver, optx.AbstractGaussNewton) and _cache.active_cache_dir() is not None:
+        try:
+            return _ExportedPrograms(solver, fn, y0, options)
+        except _cache.NotDescribable:
+            pass
+    return _JitPrograms(solver, fn, y0, options)
 
 
 class _CompileClock:
@@ -242,19 +449,22 @@ def iterate(solver, fn, y0, *, max_steps: int, options: dict | None = None, prog
     every step with the (device) iterate, e.g. to record the path (benchmarks/solvers.py).
 
     Returns ``(y, state, result, steps, history, wall_time, compile_time)``; ``wall_time``
-    excludes the compile time measured by ``jax.monitoring``.
+    excludes the compile time measured by ``jax.monitoring``. With the persistent compilation
+    cache on and a Gauss-Newton-family solver the programs are exported ones
+    (:class:`_ExportedPrograms`) and ``state`` is only the state's array leaves
+    (:class:`_FlatState`).
     """
     options = {} if options is None else dict(options)
     show = _progress_printer(progress)
-    f_struct, aux_struct = jax.eval_shape(lambda: fn(y0, None))
+    programs = _programs(solver, fn, y0, options)
     losses, times = [], []
     with _CompileClock() as clock:
         t0 = time.perf_counter()
-        state, terminate, result = _init(solver, fn, y0, options, f_struct, aux_struct)
+        state, terminate, result = programs.init()
         y, steps = y0, 0
         while (not bool(terminate) and bool(result == optx.RESULTS.successful)
                and steps < max_steps):
-            y, state, terminate, result, loss = _step(solver, fn, y, state, options)
+            y, state, terminate, result, loss = programs.step(y, state)
             steps += 1
             now = time.perf_counter() - t0 - clock.total
             losses.append(float(loss))
@@ -265,7 +475,7 @@ def iterate(solver, fn, y0, *, max_steps: int, options: dict | None = None, prog
                 observer(steps, y, losses[-1], now)
         if bool(result == optx.RESULTS.successful) and not bool(terminate):
             result = optx.RESULTS.nonlinear_max_steps_reached
-        y = _postprocess(solver, fn, y, state, options, result)
+        y = programs.postprocess(y, state, result)
         jax.block_until_ready(y)
         wall = time.perf_counter() - t0 - clock.total
     history = History(loss=np.asarray(losses), time=np.asarray(times))
@@ -304,9 +514,84 @@ def _start(problem: Problem):
     return problem.u0()
 
 
+_PROBLEM_PROGRAMS: dict[str, Callable] = {}
+
+
+def _problem_program(name: str, body: Callable, problem: Problem, *arrays):
+    """``body(problem, *arrays)`` (a tuple of arrays) as an exported program stored beside the
+    persistent cache (as :class:`_ExportedPrograms` does for the solver), or ``None`` where
+    that does not apply (cache off, a problem a key cannot describe): then the caller jits."""
+    from difflight import _cache
+
+    if _cache.active_cache_dir() is None:
+        return None
+    dyn, static = eqx.partition(problem, eqx.is_array)
+    leaves, tree = jtu.tree_flatten(dyn)
+    try:
+        key = _cache.export_key(name, _cache.describe(static), _cache.describe(leaves),
+                                _cache.describe(list(arrays)))
+    except _cache.NotDescribable:
+        return None
+    if key is None:
+        return None
+    args = (*leaves, *arrays)
+    if key in _PROBLEM_PROGRAMS and _PROBLEM_PROGRAMS[key] is None:
+        return None  # could not be exported in this process
+    call = _PROBLEM_PROGRAMS.get(key)
+    if call is None:
+        from jax import export
+
+        exported = _cache.load_exported(key)
+        if exported is not None and _avals(exported.in_avals) != _avals(args):
+            _warnings.warn(f"exported program {key}: its inputs do not fit; tracing it instead",
+                           UserWarning, stacklevel=3)
+            exported = None
+        if exported is None:
+            def flat(*xs):
+                p = eqx.combine(jtu.tree_unflatten(tree, list(xs[:len(leaves)])), static)
+                return tuple(body(p, *xs[len(leaves):]))
+
+            try:
+                exported = export.export(jax.jit(flat))(*args)
+                exported.serialize()
+            except Exception:  # noqa: BLE001 - not exportable (e.g. a host callback): jit
+                _PROBLEM_PROGRAMS[key] = None
+                return None
+            _cache.save_exported(key, exported)
+        call = _PROBLEM_PROGRAMS[key] = jax.jit(exported.call)
+    return call(*args)
+
+
+def _start_body(problem: Problem):
+    return (problem.u0(),)
+
+
+def _finish_body(problem: Problem, u):
+    g = jax.jacfwd(_natural_flat, argnums=1)(problem, u)
+    return (*problem.natural(u), g, _natural_flat(problem, u))
+
+
+def _start_any(problem: Problem):
+    """:func:`_start`, from an exported program where one applies (no tracing when stored)."""
+    out = _problem_program("start", _start_body, problem)
+    return _start(problem) if out is None else out[0]
+
+
+def _finish_any(problem: Problem, u):
+    """:func:`_finish`, from an exported program where one applies; the scene is assembled on
+    the host from the free leaves' natural values (``Problem._scene_from``)."""
+    out = _problem_program("finish", _finish_body, problem, u)
+    if out is None:
+        return _finish(problem, u)
+    *natural, g, x = out
+    return problem._scene_from(natural), list(natural), g, x
+
+
 def _residual_and_jacobian(problem: Problem, u, state=None):
     """``(r, J)`` at ``u``, read from the solver state when it holds them (saves compiling a
     second Jacobian program), else computed."""
+    if isinstance(state, _FlatState):
+        return state.residual_and_jacobian()
     f_info = getattr(state, "f_info", None)
     if isinstance(f_info, optx.FunctionInfo.ResidualJac):
         return _jacobian_from_state(state)
@@ -734,7 +1019,7 @@ def fit(
     check_settings(rtol=rtol, atol=atol, learning_rate=learning_rate)
     problem = make_problem(scene, observations, free, constraints=constraints,
                            jacobian=jacobian, buckets=buckets)
-    u0 = _start(problem)
+    u0 = _start_any(problem)
     tol = default_tolerance(u0.dtype)
     rtol = tol if rtol is None else float(rtol)
     atol = tol if atol is None else float(atol)
@@ -747,7 +1032,7 @@ def fit(
     if throw and not bool(result == optx.RESULTS.successful):
         raise FitError(f"fit: the {name} solve did not succeed after {steps} steps: "
                        f"{optx.RESULTS[result]} (pass throw=False to get the result anyway)")
-    finish = _finish(problem, u)
+    finish = _finish_any(problem, u)
     fitted_scene, fitted, _, _ = finish
     stderr_flat, msgs, cond, sigma, rss, reachable = analyse(
         problem, u, rtol=identifiability_rtol, state=state if steps else None, finish=finish)
