@@ -22,6 +22,10 @@ from ._maps import render_images as render_images
 from ._maps_problem import MapsTestProblem as MapsTestProblem
 from ._maps_problem import maps_test_problem as maps_test_problem
 from ._mesh_fit import MeshObservation as MeshObservation
+from ._mesh_maps import MeshMapsResult as MeshMapsResult
+from ._mesh_maps import MeshMapsRESULTS as MeshMapsRESULTS
+from ._mesh_maps import fit_mesh_maps as fit_mesh_maps
+from ._mesh_maps import mesh_maps_jacobian as mesh_maps_jacobian
 from ._params import CONSTRAINT_NAMES as CONSTRAINT_NAMES
 from ._params import AbstractConstraint as AbstractConstraint
 from ._params import AtMost as AtMost
