@@ -29,10 +29,12 @@ engineers (load average recorded).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -68,6 +70,10 @@ def problem(subdivisions: int, pixels: int, shading: str, seed: int = 0):
     return mesh, obs, scene, kd, int(np.count_nonzero(np.asarray(frags.mask)))
 
 
+def select_kd(s):
+    return s.material.kd
+
+
 def timed(fn):
     t = time.perf_counter()
     out = fn()
@@ -88,9 +94,9 @@ def run(sizes, dense_max: int):
             start = scene(np.full((V, 3), 0.5))
             moved = None
             for solver in ("direct", "cg"):
-                call = lambda s=solver: fitting.fit_mesh_maps(  # noqa: E731
-                    start, mesh, obs, free=lambda s: s.material.kd, linear_solver=s,
-                    identifiability=False)
+                call = functools.partial(fitting.fit_mesh_maps, start, mesh, obs,
+                                         free=select_kd, linear_solver=solver,
+                                         identifiability=False)
                 res, first = timed(call)
                 res, second = timed(call)
                 moved = ~np.asarray(res.held["kd"])
@@ -101,15 +107,16 @@ def run(sizes, dense_max: int):
                                  converged=bool(res.converged)))
                 print(rows[-1], flush=True)
             if shading == "gouraud" and V <= dense_max:
-                call = lambda: fitting.fit(start, obs, free=lambda s: s.material.kd,  # noqa: E731
-                                           throw=False)
-                res, first = timed(call)
-                res, second = timed(call)
+                call = functools.partial(fitting.fit, start, obs, free=select_kd, throw=False)
+                with warnings.catch_warnings():  # one "zero Jacobian column" per unseen kd
+                    warnings.simplefilter("ignore")
+                    res, first = timed(call)
+                    res, second = timed(call)
                 err, bad = score(res.scene.material.kd, kd, moved)
                 rows.append(dict(shading=shading, V=V, pixels=px, hit=hit, method="dense fit",
                                  first=first, second=second, error=err, over_1e5=bad,
-                                 fitted=int(moved.sum()), iterations=int(res.iterations),
-                                 converged=bool(res.converged)))
+                                 fitted=int(moved.sum()), iterations=int(res.steps),
+                                 converged=bool(res.success)))
                 print(rows[-1], flush=True)
     return rows
 

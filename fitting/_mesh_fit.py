@@ -13,8 +13,9 @@ barycentrics are fixed when it is built (the mesh and camera are data, not unkno
 
 The scene's lights are in world space (the mesh's), as for ``shade_mesh``: each residual
 evaluation moves them to view space with the camera (a rigid transform, differentiable).
-Free per-vertex colours and texels (many unknowns, each pixel reading 3 vertices or 4 texels)
-are not supported yet: the dense Jacobian of :func:`fitting.fit` would be m x (3 V).
+Free per-vertex material arrays and texels (many unknowns, each pixel reading 3 vertices or 4
+texels) are :func:`fitting.fit_mesh_maps`' job (a sparse Jacobian): the dense Jacobian of
+:func:`fitting.fit` is m x (3 V).
 """
 
 from __future__ import annotations
@@ -50,8 +51,10 @@ class MeshObservation(Observation):
             :func:`fitting.fit` with ``shadows=mesh`` computes it, and recomputes it between
             solves as the lights move.
 
-    The scene's material fields must be scalars or RGB triples (per-vertex and textured
-    material fields are not supported here yet); ``K_d`` may come from the mesh's colours.
+    With :func:`fitting.fit` the scene's material fields must be scalars or RGB triples
+    (per-vertex arrays also work with ``"gouraud"``, at the cost of a dense m x 3V Jacobian);
+    :func:`fitting.fit_mesh_maps` fits per-vertex and textured fields on these observations.
+    ``K_d`` may come from the mesh's colours.
     """
 
     view: dl.Camera

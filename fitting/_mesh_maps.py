@@ -79,20 +79,21 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Float
 
 import difflight as dl
 
 from ._mesh_maps_setup import (
     Field,
     ObsData,
-    picked_leaves,
     as_observations,
     bounds_of,
     check_targets,
     layout,
     observation_data,
     pattern,
+    picked_leaves,
+    reached_channels,
     values_at,
 )
 from ._solve import FitError
@@ -208,11 +209,13 @@ def _linearize(problem: _Problem, theta: Array) -> tuple[Array, Array]:
                                          scene).ravel())
         blocks = _local_blocks(problem, o, scene, sampled)
         free_taps = [t for f, t in zip(problem.fields, o.taps, strict=True) if f.free]
-        for per_channel, (index, weight) in zip(blocks, free_taps, strict=True):
+        free_fields = [f for f in problem.fields if f.free]
+        for f, per_channel, (_, weight) in zip(free_fields, blocks, free_taps, strict=True):
             tw = weight[o.out_index]  # (P, n_o, t)
-            for d in per_channel:
-                ds = jnp.moveaxis(d[o.out_index], -1, 1)  # (P, 3, n_o)
-                v = (o.scale[:, :, None, None] * o.out_weight[:, None, :, None]
+            for ch, d in enumerate(per_channel):
+                reach = reached_channels(f, ch)
+                ds = jnp.moveaxis(d[o.out_index], -1, 1)[:, reach]  # (P, 1 or 3, n_o)
+                v = (o.scale[:, reach, None, None] * o.out_weight[:, None, :, None]
                      * ds[..., None] * tw[:, None])
                 entries.append(v.ravel())
     r = jnp.concatenate(residuals)

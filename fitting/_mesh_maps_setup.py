@@ -11,7 +11,6 @@ field, unit-major (``x[offset + unit * c + channel]``), then the G global scalar
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -322,6 +321,14 @@ def as_observations(observations) -> list:
 # ------------------------------------------------------------------------------------------------
 
 
+def reached_channels(f: Field, channel: int) -> slice:
+    """The colour channels that channel ``channel`` of field f can change: the lighting
+    equation is per colour channel (every convention, fog included), so channel k of a
+    3-channel field reaches colour channel k only, a 1-channel field (shininess, a grey ks)
+    all three. (The Jacobian tests check J against autodiff, which would see any mixing.)"""
+    return slice(channel, channel + 1) if f.channels == 3 else slice(0, 3)
+
+
 class Pattern(NamedTuple):
     """Rows and columns of the sparse Jacobian's entries, in the order ``jacobian_values``
     produces them (host arrays, fixed for the whole solve), and each entry's structural
@@ -351,11 +358,12 @@ def pattern(data: Sequence[ObsData], fields, n_units: int, n_globals: int) -> Pa
             ti, tw = np.asarray(index)[s], np.asarray(weight)[s]  # (P, n_o, t)
             sw = sc[:, :, None, None] * (a[:, None, :, None] * tw[:, None])  # (P, 3, n_o, t)
             for ch in range(f.channels):
+                reach = reached_channels(f, ch)
                 col = f.offset + ti * f.channels + ch
-                rr, cc = np.broadcast_arrays(r[:, :, None, None], col[:, None])
+                rr, cc = np.broadcast_arrays(r[:, reach, None, None], col[:, None])
                 rows.append(rr.ravel())
                 cols.append(cc.ravel())
-                structural.append(sw.ravel())
+                structural.append(sw[:, reach].ravel())
         row0 += 3 * p_count
     for j in range(n_globals):
         rows.append(np.arange(row0))

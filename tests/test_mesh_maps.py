@@ -172,6 +172,7 @@ def test_per_vertex_kd_jointly_with_globals(x64):
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shading", dl.SHADING_MODELS)
 def test_sparse_jacobian_matches_autodiff_and_finite_differences(x64, shading):
     """J x and J^T y of the solver's sparse J (per-vertex kd, ks and shininess, texture ka... a
@@ -227,10 +228,12 @@ def test_sparse_jacobian_matches_autodiff_and_finite_differences(x64, shading):
     np.testing.assert_allclose(jac.T @ np.asarray(y), np.asarray(vjp), rtol=1e-9, atol=1e-12)
     # Structure: a pixel's row reads n_o samples (1, or Gouraud's 3 vertices), each sample
     # t_f taps of field f (phong: 3 corners; gouraud: the vertex; flat: the face's 3 corners;
-    # the texture: 4 texels) times its c_f channels, plus the 3 position columns.
+    # the texture: 4 texels), for a 3-channel field only its channel of the pixel's colour
+    # (kd, the emissive texture), a 1-channel field all three (ks, shininess); plus the 3
+    # position columns.
     n_o, t = {"phong": (1, 3), "gouraud": (3, 1), "flat": (1, 3)}[shading]
     per_row = np.diff(jac.indptr)
-    assert per_row.max() <= n_o * (t * (3 + 1 + 1) + 4 * 3) + 3
+    assert per_row.max() <= n_o * (t * (1 + 1 + 1) + 4) + 3
 
 
 # --------------------------------------------------------------------------------------------
@@ -243,8 +246,7 @@ def _small():
     cam = camera(16, 20)
     frags = dl.rasterize(mesh, cam)
     kd = jnp.full((mesh.vertex_count, 3), 0.5)
-    obs = fitting.MeshObservation(mesh, frags, cam, dl.shade_mesh(scene(kd), mesh, frags, cam),
-                                  shading="gouraud")
+    obs = fitting.MeshObservation(mesh, frags, cam, np.zeros((16, 20, 3)), shading="gouraud")
     return mesh, cam, frags, kd, obs
 
 
