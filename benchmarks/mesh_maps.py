@@ -19,7 +19,9 @@ determined``). The dense fit is scored on the same vertices.
 ``fitting.fit`` can take per-vertex kd only with ``shading="gouraud"`` (its MeshObservation
 shades a (V,) G-buffer, where a (V, 3) kd is a map of the samples); with "phong" the pixel
 G-buffer cannot take a (V, 3) array, so there is no dense row. Its Jacobian is m x 3V, one JVP
-per unknown: feasible to V = 642 here (``--dense-max``).
+per unknown: at V = 162 (486 unknowns, m = 7,485) it takes about 35 s; at V = 642 (1,926
+unknowns, m = 17,145) a run was stopped after 20 minutes without finishing its first call,
+4.2 GB resident; so the default ``--dense-max`` is 162.
 
 Times: wall seconds of the whole call; ``first`` includes compilation, ``second`` is a second
 identical call (compiled programs cached). The machine is a 2-core Xeon shared with other
@@ -137,7 +139,7 @@ def markdown(rows, meta) -> str:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="only the two smallest meshes")
-    ap.add_argument("--dense-max", type=int, default=642,
+    ap.add_argument("--dense-max", type=int, default=162,
                     help="largest V for the dense fitting.fit row")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args()

@@ -38,7 +38,8 @@ JVP each).
 The solver
 ----------
 Levenberg-Marquardt in physical coordinates: ``(J^T J + lambda diag(J^T J)) dx = -J^T r``,
-Nielsen's damping update, candidates projected onto the bounds, a step accepted when the
+Nielsen's damping update, candidates projected onto the bounds (unknowns on a bound that the
+gradient pushes outwards are held for that step: projected Newton), a step accepted when the
 cost falls. The linear system is solved either
 
 * ``linear_solver="direct"``: ``J`` assembled as a SciPy CSC matrix, ``J^T J`` formed and
@@ -49,7 +50,7 @@ cost falls. The linear system is solved either
 Which is faster is measured in ``benchmarks/mesh_maps.py`` (README). The step tolerance is
 fit_maps's: converged when every active unknown's proposed step satisfies
 ``|dx| <= atol + rtol |x|`` (default ``0.1 sqrt(eps)``), or when the predicted decrease is
-below ``4 eps`` of the cost.
+below ``4 eps`` of the cost plus ``eps^2 sum w T^2`` (the rounding floor of the residuals).
 
 Units no pixel sees
 -------------------
@@ -552,6 +553,9 @@ def fit_mesh_maps(
     m = int(r.shape[0])
     cost = float(jnp.sum(r**2))
     lam, nu = 1e-3, 2.0
+    # What float arithmetic can resolve: residuals round at about eps |target|, so a predicted
+    # decrease below eps^2 sum(w T^2) is noise.
+    floor = eps**2 * sum(float(jnp.sum((o.scale * o.target) ** 2)) for o in problem.data)
     result = MeshMapsRESULTS.max_steps_reached
     steps = 0
     relinearised = True
@@ -561,6 +565,12 @@ def fit_mesh_maps(
             grad, diag = _gradient_and_diagonal(vals, rows, cols, r, theta)
             diag_np = np.asarray(diag)
             active = diag_np > eps**2 * max(float(diag_np.max(initial=0.0)), np.finfo(dtype).tiny)
+            # Projected Newton: an unknown on its bound whose gradient pushes it outwards is
+            # held for this linearisation. Clipping it after the solve instead left the others'
+            # steps computed for a move it does not make: linear convergence (factor 1/2 for a
+            # pair of undetermined vertices, 25 iterations at V = 10,242 instead of 6).
+            theta_np, grad_np = np.asarray(theta), np.asarray(grad)
+            active &= ~(((theta_np <= lo) & (grad_np > 0)) | ((theta_np >= hi) & (grad_np < 0)))
             direct = (_Direct(np.asarray(vals), pat.rows, pat.cols, m, n, active)
                       if linear_solver == "direct" else None)
             relinearised = False
@@ -578,7 +588,7 @@ def fit_mesh_maps(
         small = bool(jnp.all(jnp.abs(step) <= atol + rtol * jnp.abs(theta)))
         jstep = _apply(vals, rows, cols, step, m=m)
         predicted = cost - float(jnp.sum((r + jstep) ** 2))
-        if small or predicted <= 4 * eps * cost:
+        if small or predicted <= 4 * eps * cost + floor:
             result = MeshMapsRESULTS.successful
             if small and predicted > 0:  # take the last (tiny) step when it helps
                 r_c = _residual_jit(problem, cand)

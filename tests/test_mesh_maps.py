@@ -267,8 +267,7 @@ def test_bad_input_names_the_argument():
     with pytest.raises(TypeError, match=r"observations: expected a fitting.MeshObservation"):
         fit(scene(kd), mesh, [], free=lambda s: s.material.kd)
     with pytest.raises(TypeError, match=r"observations\[0\]: expected a fitting.MeshObservation"):
-        fit(scene(kd), mesh, [fitting.Observation(dl.interpolate(mesh, frags, cam),
-                                                  np.zeros((16, 20, 3)))],
+        fit(scene(kd), mesh, [fitting.Observation(obs.gbuffer, np.zeros((mesh.vertex_count, 3)))],
             free=lambda s: s.material.kd)
     with pytest.raises(TypeError, match="fit_mesh_maps.mesh: expected a difflight.Mesh"):
         fit(scene(kd), obs, obs, free=lambda s: s.material.kd)
