@@ -141,6 +141,44 @@ def test_recovers_texture_kd_and_holds_unseen_texels(x64, shading):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("shading", ["phong", "gouraud"])
+def test_recovers_per_vertex_kd_ks_and_shininess_from_five_lights(x64, shading):
+    """Photometric-stereo style: one observation per light (``MeshObservation.lights``), the
+    5 lights over different parts of a plane so every vertex has a highlight somewhere."""
+    mesh = grid(n=7)
+    cam = dl.PerspectiveCamera(dl.look_at((0.0, 0.0, 0.0), (0.0, 0.0, -3.5)), width=64,
+                               height=64, fov_y=np.deg2rad(45.0))
+    frags = dl.rasterize(mesh, cam)
+    V = mesh.vertex_count
+    rng = np.random.default_rng(5)
+    kd, ks = rng.uniform(0.2, 0.8, (V, 3)), rng.uniform(0.2, 0.6, (V, 1))
+    shininess = rng.uniform(3.0, 6.0, (V, 1))
+    spots = [(-0.6, -0.6), (0.6, -0.6), (-0.6, 0.6), (0.6, 0.6), (0.0, 0.0)]
+
+    def make(kd, ks, shininess):
+        lights = [dl.PointLight(position=jnp.array([[x, y, -2.0]]), ambient=0.0, diffuse=0.8,
+                                specular=1.0) for x, y in spots]
+        return dl.Scene(lights, dl.Material(ka=0.1, kd=jnp.asarray(kd), ks=jnp.asarray(ks),
+                                            shininess=jnp.asarray(shininess)),
+                        global_ambient=0.05)
+
+    truth = make(kd, ks, shininess)
+    obs = []
+    for i in range(len(spots)):
+        alone = dl.Scene([truth.lights[i]], truth.material, global_ambient=0.05)
+        obs.append(fitting.MeshObservation(
+            mesh, frags, cam, dl.shade_mesh(alone, mesh, frags, cam, shading=shading),
+            shading=shading, lights=(i,)))
+    start = make(np.full((V, 3), 0.5), np.full((V, 1), 0.3), np.full((V, 1), 4.5))
+    result = fitting.fit_mesh_maps(start, mesh, obs, free=lambda s: (
+        s.material.kd, s.material.ks, s.material.shininess))
+    for name in ("kd", "ks", "shininess"):
+        assert np.all(np.asarray(result.determined[name]))
+    for got, want in zip(result.params, (kd, ks, shininess), strict=True):
+        np.testing.assert_allclose(np.asarray(got), want, atol=1e-5)
+
+
+@pytest.mark.slow
 def test_per_vertex_kd_jointly_with_globals(x64):
     """Per-vertex kd with a scalar ks, the shininess and the light position free (globals:
     dense columns beside the sparse ones), from two views of the sphere."""
