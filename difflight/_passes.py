@@ -280,7 +280,8 @@ def _light_loop(light: AbstractLight, samples: Samples, channels: int, specular:
         lt, v = group
         px = pixels(samples, channels, with_eye)
         f = _terms.light_terms(lt, px.normal, px.position, px.to_eye, px.shininess, specular)
-        v = None if v is None else v.astype(samples.normal[0].dtype)
+        if v is not None and v.dtype != jnp.bool_:
+            v = v.astype(samples.normal[0].dtype)
         return jnp.broadcast_to(_terms.reflected(f, lt, px.ka, px.kd, px.ks, weigh, v), shape)
 
     contribution = jax.checkpoint(contribution, prevent_cse=False)

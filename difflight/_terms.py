@@ -396,7 +396,11 @@ def reflected(f: LightTerms, light, ka: Array, kd: Array, ks: Array,
         f.attenuation if f.spot is None else f.attenuation * f.spot)
     if visibility is not None:
         with jax.named_scope("visibility"):
-            shadowing = visibility if shadowing is None else shadowing * visibility
+            if visibility.dtype == jnp.bool_:  # a select, not a convert and a multiply
+                shadowing = (visibility.astype(f.lambert.dtype) if shadowing is None
+                             else jnp.where(visibility, shadowing, jnp.zeros((), shadowing.dtype)))
+            else:
+                shadowing = visibility if shadowing is None else shadowing * visibility
     with jax.named_scope("diffuse"):
         geometric = f.lambert if shadowing is None else shadowing * f.lambert
         out = kd * weigh(light.diffuse, geometric)
