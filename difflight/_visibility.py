@@ -582,10 +582,10 @@ def visibility(mesh: Mesh, scene: Scene, fragments: Fragments | None = None,
         One array per light module of ``scene.lights``, shape (N_i, H, W) (``"phong"``),
         (N_i, V) (``"gouraud"``) or (N_i, F) (``"flat"``) with ``N_i`` the module's light
         count, bool: True where the light reaches the sample, and on masked pixels. Not
-        differentiable (discrete). ``dl.shade(..., visibility=)`` reads a bool visibility as
-        0 / 1 in its computing dtype, at one byte per light and sample (a float32 one moves
-        four: measured 1.24 against 1.13 times the forward pass without shadows at 1024 x
-        1024, 4 lights; benchmarks/shading.py).
+        differentiable (discrete). ``dl.shade(..., visibility=)`` reads a bool visibility at
+        one byte per light and sample and applies it as a select (a float32 one moves four
+        and is multiplied: measured 1.25 against 1.04 times the forward pass without shadows
+        at 1024 x 1024, 4 lights; benchmarks/shading.py).
 
     The samples are processed in chunks of 16,384, with the Embree backend in threads, one per
     core (NumPy and Embree both release the GIL); each chunk makes and traces the rays of every
