@@ -85,6 +85,30 @@ class _Sentinel:
         self.i = i
 
 
+def sentinels(tree):
+    """``tree`` with every leaf replaced by a marker of its index among the flattened leaves
+    (what a ``free`` callable is called on to learn which leaves it selects)."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return jax.tree_util.tree_unflatten(treedef, [_Sentinel(i) for i in range(len(leaves))])
+
+
+def picked_indices(picked, owner: str, not_a_field: str) -> list[int]:
+    """The leaf indices that ``picked`` (what ``free`` returned on :func:`sentinels`) names, in
+    order. Errors start with ``owner`` (e.g. ``"fit_maps: free"``); ``not_a_field`` is the
+    message for something that is not a marker, with ``{kind}`` for its type's name."""
+    picked = jax.tree_util.tree_leaves(picked, is_leaf=lambda x: x is None)
+    if not picked:
+        raise ValueError(f"{owner} selects nothing")
+    out = []
+    for p in picked:
+        if not isinstance(p, _Sentinel):
+            raise TypeError(not_a_field.format(kind=type(p).__name__))
+        if p.i in out:
+            raise ValueError(f"{owner} selects the same field twice")
+        out.append(p.i)
+    return out
+
+
 def _path_name(path) -> str:
     out = []
     for key in path:
@@ -102,9 +126,7 @@ def _select(free: Callable, scene: dl.Scene, gbuffer: dl.GBuffer) -> list[int]:
     if not callable(free):
         raise TypeError(f"fit_maps: free must be a callable such as "
                         f"`lambda s: (s.material.kd, s.material.ks)`, got {type(free).__name__}")
-    leaves, treedef = jax.tree_util.tree_flatten((scene, gbuffer))
-    sentinels = [_Sentinel(i) for i in range(len(leaves))]
-    s_scene, s_gbuffer = jax.tree_util.tree_unflatten(treedef, sentinels)
+    s_scene, s_gbuffer = sentinels((scene, gbuffer))
     try:
         n_args = len([p for p in inspect.signature(free).parameters.values()
                       if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)])
@@ -116,20 +138,11 @@ def _select(free: Callable, scene: dl.Scene, gbuffer: dl.GBuffer) -> list[int]:
         raise TypeError(
             "fit_maps: free must only select fields, e.g. `lambda s: (s.material.kd, "
             f"s.lights[0].position)`; calling it on the scene failed: {e}") from e
-    picked = jax.tree_util.tree_leaves(picked, is_leaf=lambda x: x is None)
-    if not picked:
-        raise ValueError("fit_maps: free selects nothing")
-    out = []
-    for p in picked:
-        if not isinstance(p, _Sentinel):
-            raise TypeError(
-                "fit_maps: free must return array fields of the scene (or of the G-buffer when it "
-                f"takes two arguments), got {type(p).__name__}; a field that is None (e.g. "
-                "material.kd when the G-buffer holds the albedo) cannot be freed")
-        if p.i in out:
-            raise ValueError("fit_maps: free selects the same field twice")
-        out.append(p.i)
-    return out
+    return picked_indices(
+        picked, "fit_maps: free",
+        "fit_maps: free must return array fields of the scene (or of the G-buffer when it "
+        "takes two arguments), got {kind}; a field that is None (e.g. material.kd when the "
+        "G-buffer holds the albedo) cannot be freed")
 
 
 def _layout(indices, scene, gbuffer, images) -> tuple[tuple[_Leaf, ...], int, int]:

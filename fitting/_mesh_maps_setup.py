@@ -22,6 +22,7 @@ from jaxtyping import Array, Float, Int
 
 import difflight as dl
 
+from ._maps_setup import picked_indices, sentinels
 from ._mesh_fit import MeshObservation
 
 _MATERIAL_FIELDS = ("ka", "kd", "ks", "shininess", "emissive")
@@ -82,11 +83,6 @@ class Global(NamedTuple):
     field: str  # the attribute name (for the bounds)
 
 
-class _Sentinel:
-    def __init__(self, i: int):
-        self.i = i
-
-
 def _path_name(path) -> str:
     out = "scene"
     for key in path:
@@ -104,29 +100,17 @@ def picked_leaves(free: Callable, scene: dl.Scene) -> list[int]:
     if not callable(free):
         raise TypeError("fit_mesh_maps.free: expected a callable such as `lambda s: "
                         f"s.material.kd`, got {type(free).__name__}")
-    leaves, treedef = jax.tree_util.tree_flatten(scene)
-    sentinel_scene = jax.tree_util.tree_unflatten(treedef, [_Sentinel(i) for i in
-                                                            range(len(leaves))])
     try:
-        picked = free(sentinel_scene)
+        picked = free(sentinels(scene))
     except (TypeError, AttributeError, IndexError, ValueError) as e:
         raise TypeError("fit_mesh_maps.free: it must only select fields, e.g. `lambda s: "
                         f"(s.material.kd, s.lights[0].position)`; calling it failed: {e}") from e
-    # A Texture selected as a whole stands for its texels.
-    picked = jax.tree_util.tree_leaves(picked, is_leaf=lambda x: x is None)
-    if not picked:
-        raise ValueError("fit_mesh_maps.free: selects nothing")
-    out = []
-    for p in picked:
-        if not isinstance(p, _Sentinel):
-            raise TypeError(
-                "fit_mesh_maps.free: expected array fields of the scene, got "
-                f"{type(p).__name__} (a field that is None, e.g. material.kd when the mesh's "
-                "colours are K_d, cannot be freed: set material.kd to a (V, 3) array instead)")
-        if p.i in out:
-            raise ValueError("fit_mesh_maps.free: selects the same field twice")
-        out.append(p.i)
-    return out
+    # A Texture selected as a whole stands for its texels (its leaves).
+    return picked_indices(
+        picked, "fit_mesh_maps.free:",
+        "fit_mesh_maps.free: expected array fields of the scene, got {kind} (a field that is "
+        "None, e.g. material.kd when the mesh's colours are K_d, cannot be freed: set "
+        "material.kd to a (V, 3) array instead)")
 
 
 def layout(free: Callable, scene: dl.Scene, mesh: dl.Mesh
