@@ -11,7 +11,11 @@ pixel, so every one of the 1024 x 1024 samples casts a ray to each of the 4 poin
 Cases, each the median of ``--repeat`` calls (after one warm-up call):
   * ``visibility``: what a repeated call costs (a fit that moves lights between rounds): the
     mesh's Embree BVH and per-face tables are reused from the previous call (same mesh);
-  * ``visibility, fresh BVH``: the cache emptied before each call (a new mesh every call);
+  * ``new mesh, rasterized first``: the per-face tables emptied before each call, the BVH
+    kept: a new mesh that ``dl.rasterize`` has just seen (the fragments come from it), whose
+    BVH ``dl.visibility`` shares (same centred coordinates);
+  * ``visibility, fresh BVH``: both caches emptied before each call (a new mesh every call,
+    fragments from elsewhere);
   * ``cull=False``: every sample traced to every light;
 and the CPU time of the phases of one call, each run alone in one thread (the call runs the ray
 generation and the tracing of its 16,384-sample chunks in one thread per core): BVH build,
@@ -40,7 +44,7 @@ sys.path.insert(0, str(HERE))
 from shading import machine  # noqa: E402
 
 import difflight as dl  # noqa: E402
-from difflight import _visibility  # noqa: E402
+from difflight import _raster, _visibility  # noqa: E402
 
 TARGET_S = 0.5  # issue 19: at most 0.5 s on the 2-core CPU
 LIGHTS = [[2.0, 1.0, 4.0], [-2.5, 0.5, 3.0], [0.5, 3.0, 3.5], [1.0, -2.0, 5.0]]
@@ -84,9 +88,15 @@ def median_time(fn, repeat: int, before=None) -> tuple[float, list[float], float
     return statistics.median(times), times, statistics.median(cpu)
 
 
+def clear_tables() -> None:
+    """Forget the last mesh's per-face tables (its BVH stays in rasterize's cache)."""
+    _visibility._LAST.clear()
+
+
 def clear_bvh() -> None:
     """Forget the last mesh (its BVH and per-face tables): the next call starts afresh."""
     _visibility._LAST.clear()
+    _raster._SCENES.clear()
 
 
 def phases(mesh, scene, frags, cam) -> dict:
@@ -100,7 +110,7 @@ def phases(mesh, scene, frags, cam) -> dict:
                            np.asarray(mesh.normals, np.float64))
     out["face_tables_s"] = time.process_time() - t
     t = time.process_time()
-    tracer = v._embree_tracer(geometry)
+    tracer = v._embree_tracer(geometry, mesh)
     out["bvh_build_s"] = time.process_time() - t
     lights = [light for module in v._lights(scene, geometry.centre) for light in module]
     eye = np.asarray(cam.view.eye, np.float64) - geometry.centre
@@ -196,6 +206,7 @@ def main(argv=None) -> None:
     cases = {}
     for name, kwargs, before, rays in (
             ("visibility (BVH reused)", {}, None, culled_rays),
+            ("new mesh, rasterized first (BVH shared)", {}, clear_tables, culled_rays),
             ("visibility, fresh BVH", {}, clear_bvh, culled_rays),
             ("cull=False (BVH reused)", {"cull": False}, None, samples * len(LIGHTS))):
         dl.visibility(mesh, scene, frags, cam, **kwargs)  # warm-up (and the BVH, if reused)

@@ -4,10 +4,12 @@
 convention) with Intel Embree (``embreex``), on the host: visibility is a discrete choice and
 is not differentiated. It keeps only the face index; the barycentric coordinates are then
 recomputed in float64 from the ray and the triangle, so their accuracy does not depend on
-Embree's float32. The Embree scene (the BVH) is built in world coordinates once per mesh and
-kept while the mesh's vertex array lives (a few, up to 2M triangles in all); the rays go to
-world space instead, one ``run`` per band of rows, one band per core (Embree's loop releases
-the GIL).
+Embree's float32. The Embree scene (the BVH) is built once per mesh, in world coordinates
+translated so that the mesh's bounding box is centred on the origin (:func:`centred_vertices`,
+the coordinates :mod:`difflight._visibility` traces its shadow rays in, so both share one BVH),
+and kept while the mesh's vertex array lives (a few, up to 2M triangles in all); the rays go to
+those coordinates instead, one ``run`` per band of rows, one band per core (Embree's loop
+releases the GIL).
 
 ``interpolate`` and :func:`interpolate_attribute` recompute the barycentrics from the pixel's ray
 in JAX (differentiable): for a ray ``t d`` from the eye and a triangle ``p0, p1, p2`` in view
@@ -23,10 +25,12 @@ per-face table, by scalar gathers that XLA fuses into the arithmetic (:class:`_P
 from __future__ import annotations
 
 import os
+import threading
 import warnings
 import weakref
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -92,36 +96,84 @@ def _view_vertices_np(mesh: Mesh, camera: PerspectiveCamera) -> np.ndarray:
 
 PER_PIXEL_PLANES = 1.0  # faces per pixel above which rasterize forms the planes per hit pixel
 _DEVICE = None  # one Embree device for the process (creating one starts its thread pool)
-_SCENES: OrderedDict = OrderedDict()  # id(vertices) -> (weakref, faces, Embree scene)
+_SCENES: OrderedDict = OrderedDict()  # id(vertices) -> (weakref, faces, _Bvh)
 _CACHED_FACES = 2_000_000  # keep at most this many triangles' BVHs (the newest always stays)
+_SCENES_LOCK = threading.Lock()
 
 
-def _embree_scene_of(mesh: Mesh):
-    """The committed Embree scene (BVH) of the mesh in **world** coordinates, built once per
-    mesh: cached by the identity of ``mesh.vertices`` (JAX arrays are immutable, so the same
-    array is the same geometry) and the faces' content; an entry dies with its vertex array.
-    Building costs ~0.6 us per triangle here (embreex copies the buffers element by element)."""
+class _Bvh(NamedTuple):
+    """A committed Embree scene of a mesh's triangles in the coordinates ``world - centre``
+    (float32 ``vertices``, as Embree read them)."""
+
+    scene: object
+    centre: np.ndarray  # (3,) float64
+    vertices: np.ndarray  # (V, 3) float32
+
+
+def centred_vertices(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(centre, float32(vertices - centre))`` for world vertices (V, 3) (float64): the centre
+    of their bounding box, so that float32 rounds every coordinate to within ``6e-8`` of the
+    box's diagonal whatever the mesh's distance from the world origin. The coordinates every
+    Embree query of difflight runs in (primary rays here, shadow rays in ``_visibility``)."""
+    vertices = np.asarray(vertices, np.float64)
+    centre = 0.5 * (vertices.min(0) + vertices.max(0))
+    return centre, np.ascontiguousarray(vertices - centre, np.float32)
+
+
+def build_bvh(centre: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> _Bvh:
+    """Embree's scene of the centred float32 ``vertices`` and ``faces``, committed (the BVH
+    built) now, before several threads share it. Costs ~0.6 us per triangle here: embreex
+    copies the buffers element by element (0.47 us) before Embree's build."""
     global _DEVICE
-    key = id(mesh.vertices)
-    entry = _SCENES.get(key)
-    if entry is not None and entry[0]() is mesh.vertices and entry[1] == mesh._faces:
-        _SCENES.move_to_end(key)
-        return entry[2]
     if _DEVICE is None:
         _DEVICE = _embree_device.EmbreeDevice()
     scene = _embree_scene.EmbreeScene(_DEVICE)
-    _EmbreeTriangles(scene=scene, vertices=np.asarray(mesh.vertices, np.float32),
-                     indices=mesh.faces)
-    scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))  # commit (build) now,
-    # before several threads share it
+    _EmbreeTriangles(scene=scene, vertices=vertices,
+                     indices=np.ascontiguousarray(faces, np.int32))
+    scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
+    return _Bvh(scene, centre, vertices)
+
+
+def cached_bvh(mesh: Mesh) -> _Bvh | None:
+    """The mesh's BVH if one was built for this very vertex array and faces, else None."""
+    with _SCENES_LOCK:
+        entry = _SCENES.get(id(mesh.vertices))
+        if entry is not None and entry[0]() is mesh.vertices and entry[1] == mesh._faces:
+            _SCENES.move_to_end(id(mesh.vertices))
+            return entry[2]
+    return None
+
+
+def _embree_scene_of(mesh: Mesh) -> _Bvh:
+    """The mesh's committed Embree scene (:class:`_Bvh`), built once per mesh: cached by the
+    identity of ``mesh.vertices`` (JAX arrays are immutable, so the same array is the same
+    geometry) and the faces' content; an entry dies with its vertex array. ``dl.visibility``
+    reads the same cache (:func:`cached_bvh`), and a BVH it builds lands here too."""
+    bvh = cached_bvh(mesh)
+    if bvh is None:
+        bvh = build_bvh(*centred_vertices(mesh.vertices), mesh.faces)
+        remember_bvh(mesh, bvh)
+    return bvh
+
+
+def remember_bvh(mesh: Mesh, bvh: _Bvh) -> None:
+    """Keep ``bvh`` as ``mesh``'s while its vertex array lives (at most ``_CACHED_FACES``
+    triangles in all, the oldest forgotten first)."""
+    key = id(mesh.vertices)
     try:
-        ref = weakref.ref(mesh.vertices, lambda _, key=key: _SCENES.pop(key, None))
+        ref = weakref.ref(mesh.vertices, lambda _, key=key: _forget(key))
     except TypeError:  # not weak-referenceable: do not cache
-        return scene
-    _SCENES[key] = (ref, mesh._faces, scene)
-    while sum(e[1].array.shape[0] for e in _SCENES.values()) > _CACHED_FACES and len(_SCENES) > 1:
-        _SCENES.popitem(last=False)
-    return scene
+        return
+    with _SCENES_LOCK:
+        _SCENES[key] = (ref, mesh._faces, bvh)
+        while (sum(e[1].array.shape[0] for e in _SCENES.values()) > _CACHED_FACES
+               and len(_SCENES) > 1):
+            _SCENES.popitem(last=False)
+
+
+def _forget(key: int) -> None:
+    with _SCENES_LOCK:
+        _SCENES.pop(key, None)
 
 
 def _threads() -> int:
@@ -131,19 +183,20 @@ def _threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _embree_rows(scene, camera: PerspectiveCamera, x: np.ndarray, y: np.ndarray
+def _embree_rows(bvh: _Bvh, camera: PerspectiveCamera, x: np.ndarray, y: np.ndarray
                  ) -> np.ndarray:
     """Face index (rows, W) int32 (-1: no hit) for the pixel rows whose view-space ray planes
-    are ``x`` (rows or 1, W) and ``y`` (rows, 1): one Embree ``run`` of float32 world-space rays
-    from the eye, directions ``R^T (x, y, -1)`` (``R`` the view's rotation)."""
+    are ``x`` (rows or 1, W) and ``y`` (rows, 1): one Embree ``run`` of float32 rays from the
+    eye in the BVH's centred coordinates, directions ``R^T (x, y, -1)`` (``R`` the view's
+    rotation)."""
     m = np.asarray(camera.view.view_matrix, np.float64)
     r = m[:3, :3].astype(np.float32)
     x = np.broadcast_to(np.asarray(x, np.float32), (y.shape[0], x.shape[-1]))
     d = x[..., None] * r[0]
     d += (np.asarray(y, np.float32) * r[1] - r[2])[:, None, :]
-    eye = (-(m[:3, :3].T @ m[:3, 3])).astype(np.float32)
+    eye = (-(m[:3, :3].T @ m[:3, 3]) - bvh.centre).astype(np.float32)
     # embreex reads the origins through a strided buffer: one broadcast row serves every ray.
-    face = scene.run(np.broadcast_to(eye, (d.shape[0] * d.shape[1], 3)), d.reshape(-1, 3))
+    face = bvh.scene.run(np.broadcast_to(eye, (d.shape[0] * d.shape[1], 3)), d.reshape(-1, 3))
     return np.asarray(face, np.int32).reshape(d.shape[:2])
 
 
@@ -273,10 +326,10 @@ def rasterize(mesh: Mesh, camera: PerspectiveCamera, *, backend: str = "auto") -
     bary = np.empty((h, w, 3), dtype)
     depth = np.empty((h, w), dtype)
     if backend == "embree":
-        scene = _embree_scene_of(mesh)
+        bvh = _embree_scene_of(mesh)
 
         def find(rows):
-            return _embree_rows(scene, camera, xs(rows), y[rows])
+            return _embree_rows(bvh, camera, xs(rows), y[rows])
     else:
         def find(rows):
             xr, yr = np.broadcast_arrays(xs(rows), y[rows])

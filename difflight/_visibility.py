@@ -80,18 +80,23 @@ from ._checks import is_concrete
 from ._lights import DirectionalLight, PointLight, SpotLight
 from ._mesh import Mesh, check_mesh
 from ._perspective import PerspectiveCamera
-from ._raster import Fragments, _check_camera, _check_fragments, resolve_backend
+from ._raster import (
+    Fragments,
+    _check_camera,
+    _check_fragments,
+    _embree_scene,
+    build_bvh,
+    cached_bvh,
+    centred_vertices,
+    remember_bvh,
+    resolve_backend,
+)
 from ._scene import Scene
 from ._shade import check_visibility as check_visibility
 
 __all__ = ["visibility", "visibility_at", "face_samples", "check_visibility", "default_epsilon",
            "BACKENDS"]
 
-try:  # Embree through embreex, as in _raster.
-    from embreex import rtcore_scene as _embree_scene
-    from embreex.mesh_construction import TriangleMesh as _EmbreeTriangles
-except ImportError:  # pragma: no cover - exercised only without embreex
-    _embree_scene = None
 
 BACKENDS = ("auto", "embree", "numpy")
 
@@ -326,26 +331,26 @@ class _Geometry:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray):
         self.key = (vertices.copy(), faces.copy(), normals.copy())
-        self.centre = 0.5 * (vertices.min(0) + vertices.max(0))
-        centred = vertices - self.centre
-        self.vertices = np.ascontiguousarray(centred, np.float32)
+        self.centre, self.vertices = centred_vertices(vertices)
         self.faces = np.ascontiguousarray(faces, np.int32)
-        self.tables = _face_tables(centred, faces, normals)
+        self.tables = _face_tables(vertices - self.centre, faces, normals)
         self._embree = None
 
     def matches(self, vertices, faces, normals) -> bool:
         return all(a.shape == b.shape and np.array_equal(a, b)
                    for a, b in zip(self.key, (vertices, faces, normals), strict=True))
 
-    def embree(self):
+    def embree(self, mesh: Mesh):
+        """The committed Embree scene: the one :func:`difflight.rasterize` built for this
+        ``mesh`` (the same centred float32 triangles, ``_raster.centred_vertices``) when it has
+        one, else built here and left in rasterize's cache too. Committed before use, so the
+        queries can run in threads (embreex releases the GIL while tracing)."""
         if self._embree is None:
-            scene = _embree_scene.EmbreeScene()
-            _EmbreeTriangles(scene=scene, vertices=self.vertices, indices=self.faces)
-            # The first query commits the scene (builds the BVH); later ones only read it, so
-            # they can run in threads (embreex releases the GIL while tracing).
-            one = np.zeros((1, 3), np.float32)
-            scene.run(one, one + 1, dists=np.zeros(1, np.float32), query="OCCLUDED")
-            self._embree = scene
+            bvh = cached_bvh(mesh)
+            if bvh is None or not np.array_equal(bvh.vertices, self.vertices):
+                bvh = build_bvh(self.centre, self.vertices, self.faces)
+                remember_bvh(mesh, bvh)
+            self._embree = bvh.scene
         return self._embree
 
 
@@ -360,9 +365,9 @@ def _geometry(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> _
         return _LAST[0]
 
 
-def _embree_tracer(geometry: _Geometry):
+def _embree_tracer(geometry: _Geometry, mesh: Mesh):
     with _LAST_LOCK:
-        scene = geometry.embree()
+        scene = geometry.embree(mesh)
 
     def occluded(origin, direction, far):
         if len(origin) == 0:
@@ -418,15 +423,15 @@ def _numpy_tracer(geometry: _Geometry, chunk: int = 1 << 20):
 CHUNK = 1 << 14  # samples per work item: its planes (64 KiB each) stay in the CPU's cache
 
 
-def _trace(geometry: _Geometry, lights: list[_Light], count: int, samples, epsilon: float,
-           cull: bool, backend: str) -> np.ndarray:
+def _trace(mesh: Mesh, geometry: _Geometry, lights: list[_Light], count: int, samples,
+           epsilon: float, cull: bool, backend: str) -> np.ndarray:
     """The one ray-casting loop: ``V`` (L, count) bool of ``count`` samples for the flattened
     ``lights``; ``samples(start, stop)`` gives the :class:`_Samples` of samples
     ``start:stop``. Chunks of :data:`CHUNK` samples, with Embree in one thread per core."""
     v = np.ones((len(lights), count), bool)
     if not lights or not count:
         return v
-    tracer = (_embree_tracer if backend == "embree" else _numpy_tracer)(geometry)
+    tracer = _embree_tracer(geometry, mesh) if backend == "embree" else _numpy_tracer(geometry)
 
     def work(start: int) -> None:
         stop = min(start + CHUNK, count)
@@ -541,7 +546,8 @@ def visibility_at(mesh: Mesh, scene: Scene, points: Float[Array, "*s 3"],
         return _Samples(point[:, start:stop], nrm, nrm)
 
     flat = [light for module in lights for light in module]
-    return _per_module(_trace(geometry, flat, point.shape[1], samples, epsilon, cull, backend),
+    return _per_module(_trace(mesh, geometry, flat, point.shape[1], samples, epsilon, cull,
+                              backend),
                        lights, shape)
 
 
@@ -625,5 +631,5 @@ def visibility(mesh: Mesh, scene: Scene, fragments: Fragments | None = None,
             return _samples(geometry.tables, plane, eye, face[px],
                             rotation.T @ _pixel_rays(camera_k, w, px), barycentric[px])
 
-        v[:, pixel] = _trace(geometry, flat, len(pixel), samples, epsilon, cull, backend)
+        v[:, pixel] = _trace(mesh, geometry, flat, len(pixel), samples, epsilon, cull, backend)
     return _per_module(v, lights, (h, w))

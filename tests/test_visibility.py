@@ -142,8 +142,8 @@ def test_spot_light_traces_only_its_cone(plane_scene, monkeypatch):
     traced = []
     real = _visibility._embree_tracer
 
-    def counting(geometry):
-        occluded = real(geometry)
+    def counting(geometry, mesh):
+        occluded = real(geometry, mesh)
 
         def run(origin, direction, far):
             traced.append(int((far >= 0).sum()))  # not traced: far = -1
@@ -241,6 +241,66 @@ def busy_scene() -> dl.Scene:
                      dl.DirectionalLight([0.3, 0.2, -1.0], 0.0, 1.0, 1.0),
                      dl.SpotLight([0.0, -1.0, 4.0], [0.0, 0.3, -1.0], 0.2, 0.45, 1.0, 0.0, 1.0,
                                   1.0)], MATERIAL)
+
+
+def test_rasterize_and_visibility_share_one_bvh(monkeypatch):
+    """One Embree BVH per mesh, whichever of rasterize and visibility comes first, in the same
+    centred coordinates, so the shadows do not depend on which built it."""
+    from difflight import _raster
+
+    builds = []
+    real = _raster.build_bvh
+
+    def counting(*args):
+        builds.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(_raster, "build_bvh", counting)
+    monkeypatch.setattr(_visibility, "build_bvh", counting)
+    cam = camera()
+    scene = dl.Scene([dl.PointLight(LIGHT, 0.0, 1.0, 1.0)], MATERIAL)
+    verts = np.asarray(plane_and_occluder().vertices)
+    faces = plane_and_occluder().faces
+    # rasterize first: visibility reuses its BVH
+    mesh = dl.Mesh(verts, faces)
+    frags = dl.rasterize(mesh, cam)
+    assert len(builds) == 1
+    _visibility._LAST.clear()  # the per-face tables too, as for a new mesh
+    (after_raster,) = dl.visibility(mesh, scene, frags, cam, backend="embree")
+    assert len(builds) == 1
+    # visibility first (a new mesh object, same numbers): rasterize reuses the BVH it built
+    mesh2 = dl.Mesh(verts, faces)
+    _visibility._LAST.clear()
+    (alone,) = dl.visibility(mesh2, scene, frags, cam, backend="embree")
+    assert len(builds) == 2
+    frags2 = dl.rasterize(mesh2, cam)
+    assert len(builds) == 2
+    np.testing.assert_array_equal(np.asarray(alone), np.asarray(after_raster))
+    np.testing.assert_array_equal(np.asarray(frags2.face), np.asarray(frags.face))
+    assert 0 < np.mean(np.asarray(alone)) < 1  # a shadow is there
+
+
+def test_far_from_the_origin_rasterizes_and_shadows_as_at_the_origin(x64):
+    """Embree's float32 sees the mesh's coordinates relative to its bounding box's centre: a
+    scene moved 1e5 units away gives the same faces and shadows as at the origin (in world
+    float32 the coordinates would round to 8e-3 there, a tenth of the occluder)."""
+    offset = np.array([1e5, -2e5, 5e4])
+    mesh = plane_and_occluder()
+    cam = camera()
+    scene = dl.Scene([dl.PointLight(LIGHT, 0.0, 1.0, 1.0)], MATERIAL)
+    far_mesh = dl.Mesh(np.asarray(mesh.vertices) + offset, mesh.faces)
+    far_cam = dl.PerspectiveCamera(dl.look_at(np.asarray(cam.view.eye) + offset,
+                                              np.array([0.0, 0.2, 0.0]) + offset),
+                                   width=W, height=H, fov_y=FOV)
+    far_scene = dl.Scene([dl.PointLight(LIGHT + offset, 0.0, 1.0, 1.0)], MATERIAL)
+    near_f, far_f = dl.rasterize(mesh, cam), dl.rasterize(far_mesh, far_cam)
+    face, far_face = np.asarray(near_f.face), np.asarray(far_f.face)
+    assert np.mean(face == far_face) > 0.9995  # 0.998 with a BVH in world float32
+    (v,) = dl.visibility(mesh, scene, near_f, cam, backend="embree")
+    (far_v,) = dl.visibility(far_mesh, far_scene, far_f, far_cam, backend="embree")
+    same = face == far_face
+    assert np.mean(np.asarray(v)[0][same] == np.asarray(far_v)[0][same]) > 0.999
+    assert 0 < np.mean(np.asarray(v)) < 1
 
 
 def test_embree_and_numpy_backends_agree():
