@@ -72,17 +72,18 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable, Sequence
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.sparse
-import scipy.sparse.linalg
 from jaxtyping import Array, Float
 
 import difflight as dl
+
+if TYPE_CHECKING:
+    import scipy.sparse
 
 from ._mesh_maps_setup import (
     Field,
@@ -279,12 +280,16 @@ class _Direct:
     (SciPy CSC), solved with SuperLU for each damping."""
 
     def __init__(self, vals, rows, cols, m, n, active):
+        import scipy.sparse  # here, not at import: `import fitting` stays ~0.1 s quicker
+
         self.index = np.flatnonzero(active)
         j = scipy.sparse.csc_matrix((vals, (rows, cols)), shape=(m, n))[:, self.index]
         self.normal = (j.T @ j).tocsc()
         self.diag = self.normal.diagonal()
 
     def solve(self, grad, lam, n):
+        import scipy.sparse.linalg
+
         a = self.normal + scipy.sparse.diags(lam * self.diag, format="csc")
         dx = np.zeros(n)
         dx[self.index] = scipy.sparse.linalg.splu(a).solve(-np.asarray(grad)[self.index])
@@ -296,6 +301,8 @@ def _null_overlap(vals, rows, cols, m, n, active) -> np.ndarray:
     Jacobian's active columns (dense eigendecomposition of ``J^T J`` in float64; eigenvalues
     below ``10 n eps lambda_max`` count as zero). 0: determined; 1: free along a null
     direction by itself; in between: only a combination with other unknowns is determined."""
+    import scipy.sparse
+
     index = np.flatnonzero(active)
     j = scipy.sparse.csc_matrix((np.asarray(vals, np.float64), (rows, cols)), shape=(m, n))
     a = (j[:, index].T @ j[:, index]).toarray()
@@ -468,6 +475,8 @@ def mesh_maps_jacobian(scene: dl.Scene, mesh: dl.Mesh, observations, *, free: Ca
     :func:`fit_mesh_maps` uses at the scene's current values (unknowns laid out field after
     field, unit-major, then the globals; residual rows: observation after observation, its
     informative pixels in raster order, 3 channels each). For tests and diagnostics."""
+    import scipy.sparse
+
     problem, theta, _, _, pat = _build(scene, mesh, observations, free)
     r, vals = _linearize(problem, theta)
     n = problem.n_units + problem.n_globals

@@ -85,6 +85,12 @@ def test_difflight_does_not_import_fitting():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+def test_fitting_imports_scipy_sparse_only_when_a_mesh_maps_solve_needs_it():
+    code = ("import sys, fitting; assert 'scipy.sparse' not in sys.modules, "
+            "[m for m in sys.modules if m.startswith('scipy')]")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
 # ---------------------------------------------------------------------------------------------
 # Bad input: exit status 2 and one line on stderr, never a traceback (issues 17.7, 22.9)
 # ---------------------------------------------------------------------------------------------
