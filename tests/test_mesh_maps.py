@@ -313,3 +313,31 @@ def test_bad_input_names_the_argument():
         fit(scene(kd), mesh, obs, free=lambda s: s.material.kd, linear_solver="qr")
     with pytest.raises(TypeError, match="free: expected array fields"):
         fit(scene(kd), mesh, obs, free=lambda s: "kd")
+
+
+@pytest.mark.parametrize("shading", ["phong", "gouraud"])
+def test_float32_recovers_per_vertex_kd_to_float32_accuracy(x32, shading):
+    """The library default precision: the solve runs in float32 (its tolerances follow the
+    dtype) and recovers the determined vertices to float32's accuracy on the image."""
+    mesh = icosphere(2)  # 162 vertices
+    assert mesh.vertices.dtype == jnp.float32
+    cam = camera(56, 64)
+    frags = dl.rasterize(mesh, cam)
+    rng = np.random.default_rng(5)
+    kd_true = rng.uniform(0.15, 0.85, (mesh.vertex_count, 3)).astype(np.float32)
+    target = dl.shade_mesh(scene(jnp.asarray(kd_true)), mesh, frags, cam, shading=shading)
+    obs = fitting.MeshObservation(mesh, frags, cam, target, shading=shading)
+    result = fitting.fit_mesh_maps(scene(jnp.full((mesh.vertex_count, 3), 0.5, jnp.float32)),
+                                   mesh, obs, free=lambda s: s.material.kd)
+    assert result.converged
+    got = np.asarray(result.params[0])
+    assert got.dtype == np.float32
+    det = np.asarray(result.determined["kd"])
+    held = np.asarray(result.held["kd"])
+    np.testing.assert_array_equal(det, ~held)  # every vertex it moved is determined ...
+    assert det.sum() > 0.6 * faces_seen(mesh, frags).sum()  # ... most of the seen ones
+    # measured 5e-5 (phong) and 4e-5 (gouraud): float32 image rounding (6e-8) times the
+    # conditioning of per-vertex kd seen through a few pixels each
+    np.testing.assert_allclose(got[det], kd_true[det], atol=2e-4)
+    image = dl.shade_mesh(result.scene, mesh, frags, cam, shading=shading)
+    np.testing.assert_allclose(np.asarray(image), np.asarray(target), atol=2e-5)
