@@ -542,3 +542,16 @@ def as_float32(tree):
     ):
         return np.asarray(tree, dtype=np.float32).astype(np.float64)
     return tree
+
+
+def pixel_conditioning(jac, mask):
+    """Per pixel of a per-pixel fit (``fit_maps``): the smallest singular value of its
+    relative-Jacobian block and the number of images that see it lit. ``jac`` (n_images, H, W,
+    3, k): the images' derivatives along the pixel's k scaled channels; ``mask`` (H, W).
+    Returns ``(sigma_min, lit)`` (H, W), 0 off the mask."""
+    h, w = jac.shape[1:3]
+    blocks = jac.transpose(1, 2, 0, 3, 4).reshape(h, w, -1, jac.shape[-1])
+    sigma = np.linalg.svd(blocks, compute_uv=False)[..., -1]
+    lit = (np.linalg.norm(jac, axis=(3, 4)) > 1e-3).sum(axis=0)
+    valid = np.asarray(mask)
+    return np.where(valid, sigma, 0.0), np.where(valid, lit, 0)

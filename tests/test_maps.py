@@ -91,12 +91,7 @@ def _ref_conditioning(prob):
         d = (_ref_images(prob, up) - _ref_images(prob, dn)) / (2 * h)[None, ..., None]
         cols.append(d * scale[None, ..., None])  # relative-change sensitivity
     jac = np.stack(cols, axis=-1)  # (n, H, W, 3, 5)
-    h, w = jac.shape[1:3]
-    blocks = jac.transpose(1, 2, 0, 3, 4).reshape(h, w, -1, 5)
-    sigma = np.linalg.svd(blocks, compute_uv=False)[..., -1]
-    lit = (np.linalg.norm(jac, axis=(3, 4)) > 1e-3).sum(axis=0)
-    valid = np.asarray(prob.gbuffer.mask)
-    return np.where(valid, sigma, 0.0), np.where(valid, lit, 0)
+    return reference.pixel_conditioning(jac, prob.gbuffer.mask)
 
 
 def _never_lit(prob):

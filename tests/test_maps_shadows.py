@@ -95,12 +95,7 @@ def _ref_conditioning(prob, vis):
     scale = np.stack([np.maximum(np.abs(truth[leaf][..., c]), 1e-2) for leaf, c in _CHANNELS],
                      -1)
     jac = _ref_jacobian(prob, truth, vis) * scale[None, :, :, None, :]
-    h, w = jac.shape[1:3]
-    blocks = jac.transpose(1, 2, 0, 3, 4).reshape(h, w, -1, 5)
-    sigma = np.linalg.svd(blocks, compute_uv=False)[..., -1]
-    lit = (np.linalg.norm(jac, axis=(3, 4)) > 1e-3).sum(axis=0)
-    valid = np.asarray(prob.gbuffer.mask)
-    return np.where(valid, sigma, 0.0), np.where(valid, lit, 0)
+    return reference.pixel_conditioning(jac, prob.gbuffer.mask)
 
 
 def _relative_errors(params, truth):

@@ -50,6 +50,14 @@ def scene(kd, ks=0.4, shininess=16.0, position=(1.5, 1.8, -1.5), **lights):
                     global_ambient=0.05)
 
 
+def front_view(mesh, width, height):
+    """A camera at the origin looking down -z at ``grid``'s plane (45 degrees), and the
+    mesh's fragments through it."""
+    cam = dl.PerspectiveCamera(dl.look_at((0.0, 0.0, 0.0), (0.0, 0.0, -3.5)), width=width,
+                               height=height, fov_y=np.deg2rad(45.0))
+    return cam, dl.rasterize(mesh, cam)
+
+
 def faces_seen(mesh, frags):
     """Vertices of the faces some pixel hits (the structural 'observed' set)."""
     hit = np.asarray(frags.face)[np.asarray(frags.mask)]
@@ -109,9 +117,7 @@ def test_recovers_texture_kd_and_holds_unseen_texels(x64, shading):
     # uv covers only [0, 0.75]^2 of a 6 x 6 texture: the last row/column of texels (upper
     # and right edges) is read by no pixel (clamp: no wrap-around).
     mesh = grid(n=13 if shading == "gouraud" else 7, uv_extent=0.75)
-    cam = dl.PerspectiveCamera(dl.look_at((0.0, 0.0, 0.0), (0.0, 0.0, -3.5)), width=64,
-                               height=64, fov_y=np.deg2rad(45.0))
-    frags = dl.rasterize(mesh, cam)
+    cam, frags = front_view(mesh, 64, 64)
     rng = np.random.default_rng(2)
     texels = rng.uniform(0.1, 0.9, (6, 6, 3))
     truth = scene(dl.Texture(texels, wrap="clamp"), position=(0.5, 0.8, -1.0))
@@ -146,9 +152,7 @@ def test_recovers_per_vertex_kd_ks_and_shininess_from_five_lights(x64, shading):
     """Photometric-stereo style: one observation per light (``MeshObservation.lights``), the
     5 lights over different parts of a plane so every vertex has a highlight somewhere."""
     mesh = grid(n=7)
-    cam = dl.PerspectiveCamera(dl.look_at((0.0, 0.0, 0.0), (0.0, 0.0, -3.5)), width=64,
-                               height=64, fov_y=np.deg2rad(45.0))
-    frags = dl.rasterize(mesh, cam)
+    cam, frags = front_view(mesh, 64, 64)
     V = mesh.vertex_count
     rng = np.random.default_rng(5)
     kd, ks = rng.uniform(0.2, 0.8, (V, 3)), rng.uniform(0.2, 0.6, (V, 1))
@@ -217,9 +221,7 @@ def test_sparse_jacobian_matches_autodiff_and_finite_differences(x64, shading):
     texture emissive, and a light position) against jax.jvp / jax.vjp of shade_mesh and
     central differences."""
     mesh = grid(n=5)
-    cam = dl.PerspectiveCamera(dl.look_at((0.0, 0.0, 0.0), (0.0, 0.0, -3.5)), width=20,
-                               height=18, fov_y=np.deg2rad(45.0))
-    frags = dl.rasterize(mesh, cam)
+    cam, frags = front_view(mesh, 20, 18)
     V = mesh.vertex_count
     rng = np.random.default_rng(4)
     kd = rng.uniform(0.2, 0.8, (V, 3))

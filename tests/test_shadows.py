@@ -234,6 +234,15 @@ def _sphere_on_plane():
     return dl.Mesh(vertices, faces, normals=normals)
 
 
+def _sphere_on_plane_view(width, height):
+    """The sphere on the plane, the camera that sees both from the front-left above, and its
+    fragments."""
+    mesh = _sphere_on_plane()
+    camera = dl.PerspectiveCamera(dl.look_at((0.0, -6.0, 4.5), (0.0, 0.0, 0.3)), width=width,
+                                  height=height, fov_y=0.75)
+    return mesh, camera, dl.rasterize(mesh, camera)
+
+
 def _lit_scene(position, diffuse):
     light = dl.PointLight(position, ambient=0.02, diffuse=diffuse, specular=0.3,
                           attenuation=(1.0, 0.0, 0.04))
@@ -249,10 +258,7 @@ def test_fit_with_shadows_recomputed_recovers_the_light_and_its_shadow():
     import fitting
 
     with enable_x64(True):
-        mesh = _sphere_on_plane()
-        camera = dl.PerspectiveCamera(dl.look_at((0.0, -6.0, 4.5), (0.0, 0.0, 0.3)), width=64,
-                                      height=48, fov_y=0.75)
-        frags = dl.rasterize(mesh, camera)
+        mesh, camera, frags = _sphere_on_plane_view(64, 48)
         truth = _lit_scene([1.6, 0.9, 3.2], [0.9, 0.8, 0.7])
         true_v = dl.visibility(mesh, truth, frags, camera)
         assert 0.05 < 1 - float(np.mean(np.asarray(true_v[0])[:, np.asarray(frags.mask)])) < 0.5
@@ -278,10 +284,7 @@ def test_fit_with_shadows_recomputed_recovers_the_light_and_its_shadow():
 def test_fit_with_shadows_bad_input():
     import fitting
 
-    mesh = _sphere_on_plane()
-    camera = dl.PerspectiveCamera(dl.look_at((0.0, -6.0, 4.5), (0.0, 0.0, 0.3)), width=16,
-                                  height=12, fov_y=0.75)
-    frags = dl.rasterize(mesh, camera)
+    mesh, camera, frags = _sphere_on_plane_view(16, 12)
     scene = _lit_scene([1.6, 0.9, 3.2], 0.8)
     target = dl.shade_mesh(scene, mesh, frags, camera)
     free = lambda s: s.lights[0].diffuse  # noqa: E731
@@ -334,10 +337,7 @@ def test_mesh_observation_with_vertex_and_face_visibility(shading):
     import fitting
 
     with enable_x64(True):
-        mesh = _sphere_on_plane()
-        camera = dl.PerspectiveCamera(dl.look_at((0.0, -6.0, 4.5), (0.0, 0.0, 0.3)), width=48,
-                                      height=36, fov_y=0.75)
-        frags = dl.rasterize(mesh, camera)
+        mesh, camera, frags = _sphere_on_plane_view(48, 36)
         truth = _lit_scene([1.6, 0.9, 3.2], [0.9, 0.8, 0.7])
         vis = dl.visibility(mesh, truth, frags, camera, shading=shading)
         count = mesh.vertex_count if shading == "gouraud" else mesh.face_count
@@ -366,10 +366,7 @@ def test_fit_with_shadows_recomputed_for_gouraud_and_flat(shading):
     import fitting
 
     with enable_x64(True):
-        mesh = _sphere_on_plane()
-        camera = dl.PerspectiveCamera(dl.look_at((0.0, -6.0, 4.5), (0.0, 0.0, 0.3)), width=64,
-                                      height=48, fov_y=0.75)
-        frags = dl.rasterize(mesh, camera)
+        mesh, camera, frags = _sphere_on_plane_view(64, 48)
         truth = _lit_scene([1.6, 0.9, 3.2], [0.9, 0.8, 0.7])
         true_v = dl.visibility(mesh, truth, frags, camera, shading=shading)
         target = dl.shade_mesh(truth, mesh, frags, camera, shading=shading, shadows=True)
