@@ -17,8 +17,8 @@ Gouraud, (N_i, F) for flat (``dl.visibility(..., shading=)``).
 The scene's lights are in world space (the mesh's), as for ``shade_mesh``: each residual
 evaluation moves them to view space with the camera (a rigid transform, differentiable).
 Free per-vertex material arrays and texels (many unknowns, each pixel reading 3 vertices or 4
-texels) are :func:`fitting.fit_mesh_maps`' job (a sparse Jacobian): the dense Jacobian of
-:func:`fitting.fit` is m x (3 V).
+texels) are :func:`fitting.fit_mesh_maps`' job (a sparse Jacobian), and :func:`fitting.fit`
+routes them there (``fitting/_mesh_route.py``): its dense Jacobian would be m x (3 V).
 """
 
 from __future__ import annotations
@@ -55,13 +55,15 @@ class MeshObservation(Observation):
             scene, fragments, camera, shading=shading)``. :func:`fitting.fit` with
             ``shadows=mesh`` computes it, and recomputes it between solves as the lights move.
 
-    With :func:`fitting.fit` the scene's material fields must be scalars or RGB triples
-    (per-vertex arrays also work with ``"gouraud"``, at the cost of a dense m x 3V Jacobian);
-    :func:`fitting.fit_mesh_maps` fits per-vertex and textured fields on these observations.
-    ``K_d`` may come from the mesh's colours.
+    ``mesh`` is kept (``MeshObservation.mesh``) so that :func:`fitting.fit` can hand free
+    per-vertex arrays and texels to :func:`fitting.fit_mesh_maps` (its sparse Jacobian) when
+    every observation shows the same mesh; :func:`fitting.make_problem` drops it (the residual
+    never reads it). ``fit(..., jacobian="dense")`` keeps the dense m x 3V Jacobian instead
+    (per-vertex arrays with ``"gouraud"`` only). ``K_d`` may come from the mesh's colours.
     """
 
     view: dl.Camera
+    mesh: dl.Mesh | None
     corners: Int[Array, "*p k"] | None
     weights: Float[Array, "*p k"] | None
     hit: Bool[Array, "*p"] | None
@@ -87,6 +89,7 @@ class MeshObservation(Observation):
                          visibility=visibility if shading == "phong" else None)
         self.fragments = fragments
         self.camera = camera
+        self.mesh = mesh
         self.view = camera.view
         self.shading = shading
         self.corners = self.weights = self.hit = None

@@ -84,6 +84,7 @@ from jaxtyping import Array, Float
 
 import difflight as dl
 
+from ._errors import FitError
 from ._mesh_maps_setup import (
     Field,
     ObsData,
@@ -97,7 +98,6 @@ from ._mesh_maps_setup import (
     reached_channels,
     values_at,
 )
-from ._solve import FitError
 
 __all__ = ["fit_mesh_maps", "MeshMapsResult", "MeshMapsRESULTS", "mesh_maps_jacobian"]
 
@@ -475,6 +475,11 @@ def mesh_maps_jacobian(scene: dl.Scene, mesh: dl.Mesh, observations, *, free: Ca
     return r, j
 
 
+def _report(callback, iteration: int, cost: float) -> None:
+    if callback is not None:
+        callback(iteration, cost)
+
+
 # ------------------------------------------------------------------------------------------------
 # the public entry point
 # ------------------------------------------------------------------------------------------------
@@ -494,6 +499,7 @@ def fit_mesh_maps(
     cg_rtol: float = 1e-8,
     identifiability: bool | None = None,
     throw: bool = True,
+    callback: Callable[[int, float], None] | None = None,
 ) -> MeshMapsResult:
     """Fit per-vertex and per-texel material fields (and optionally a few globals) on a mesh.
 
@@ -523,6 +529,9 @@ def fit_mesh_maps(
             are active.
         throw: raise :class:`fitting.FitError` when the solve did not converge; with
             ``throw=False`` the last accepted iterate comes back with ``converged=False``.
+        callback: called as ``callback(iteration, cost)`` after every iteration (accepted or
+            rejected), with the cost F of the current accepted iterate (``fitting.fit`` records
+            its history and progress with it).
 
     Returns:
         A :class:`MeshMapsResult` (units that no pixel constrains are held and reported).
@@ -582,6 +591,7 @@ def fit_mesh_maps(
                            max_steps=int(cg_max_steps))
         if not bool(jnp.all(jnp.isfinite(dx))):
             result = MeshMapsRESULTS.linear_solve_failed
+            _report(callback, steps, cost)
             break
         cand = jnp.clip(theta + dx, lo_j, hi_j)
         step = cand - theta
@@ -596,6 +606,7 @@ def fit_mesh_maps(
                 if cost_c < cost:
                     theta, r, cost = cand, r_c, cost_c
                     r, vals = _linearize(problem, theta)
+            _report(callback, steps, cost)
             break
         r_c = _residual_jit(problem, cand)
         cost_c = float(jnp.sum(r_c**2))
@@ -611,7 +622,9 @@ def fit_mesh_maps(
             nu *= 2
             if lam > 1e12:
                 result = MeshMapsRESULTS.stalled
+                _report(callback, steps, cost)
                 break
+        _report(callback, steps, cost)
     seconds = time.perf_counter() - start
     converged = result is MeshMapsRESULTS.successful
     if throw and not converged:

@@ -113,17 +113,45 @@ def picked_leaves(free: Callable, scene: dl.Scene) -> list[int]:
         "material.kd to a (V, 3) array instead)")
 
 
+def _material_leaves(with_path) -> dict[str, int]:
+    """Material field name -> index (among the scene's flattened leaves) of its array, or of
+    its texels for a texture."""
+    index_of = {}
+    for i, (path, _) in enumerate(with_path):
+        names = [k.name for k in path if isinstance(k, jax.tree_util.GetAttrKey)]
+        if len(names) >= 2 and names[0] == "material" and names[1] in _MATERIAL_FIELDS:
+            index_of[names[1]] = i
+    return index_of
+
+
+def per_unit_fields(free: Callable, scene: dl.Scene, mesh: dl.Mesh) -> tuple[str, ...]:
+    """The material fields that ``free`` selects and that are per-unit on ``mesh``: a
+    :class:`difflight.Texture` or a per-vertex array ``(V, c)`` with V the mesh's vertex count
+    (what :func:`layout` fits as units). ``()`` when there are none, or when ``free`` does not
+    select fields at all (the caller's own checks report that)."""
+    try:
+        picked = set(picked_leaves(free, scene))
+    except (TypeError, ValueError):
+        return ()
+    index_of = _material_leaves(jax.tree_util.tree_flatten_with_path(scene)[0])
+    out = []
+    for name in _MATERIAL_FIELDS:
+        value = getattr(scene.material, name)
+        per_unit = isinstance(value, dl.Texture) or (
+            value is not None and jnp.ndim(value) == 2
+            and jnp.shape(value)[0] == mesh.vertex_count)
+        if per_unit and index_of.get(name) in picked:
+            out.append(name)
+    return tuple(out)
+
+
 def layout(free: Callable, scene: dl.Scene, mesh: dl.Mesh
            ) -> tuple[tuple[Field, ...], tuple[Global, ...], int, int]:
     """The scene's per-unit material fields (free and fixed) and the free globals; returns
     ``(fields, globals, N, G)`` with N the per-unit unknowns and G the global ones."""
     picked = picked_leaves(free, scene)
     with_path, _ = jax.tree_util.tree_flatten_with_path(scene)
-    index_of = {}  # material field name -> leaf index of its array (or of its texels)
-    for i, (path, _) in enumerate(with_path):
-        names = [k.name for k in path if isinstance(k, jax.tree_util.GetAttrKey)]
-        if len(names) >= 2 and names[0] == "material" and names[1] in _MATERIAL_FIELDS:
-            index_of[names[1]] = i
+    index_of = _material_leaves(with_path)
     fields, n = [], 0
     for name in _MATERIAL_FIELDS:
         value = getattr(scene.material, name)
@@ -277,7 +305,7 @@ def observation_data(i: int, obs: MeshObservation, mesh: dl.Mesh, fields, dtype)
         corners = bary = None
         uv_samples = None if uv is None else (uv if obs.shading == "gouraud"
                                               else uv[faces].mean(axis=1))
-        gbuffer, visibility = obs.gbuffer, None
+        gbuffer, visibility = obs.gbuffer, obs.visibility  # (N_i, V) / (N_i, F): per sample
         out_index, out_weight = np.asarray(c.corners), np.asarray(c.weights, np.float64)
         background = 1.0 - np.asarray(c.hit, np.float64)
     return ObsData(

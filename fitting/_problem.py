@@ -429,7 +429,10 @@ def make_problem(scene: dl.Scene, observations, free, *, constraints=None,
     if jacobian not in ("grouped", "dense", "autodiff", "auto"):
         raise ValueError(
             f"jacobian: expected 'grouped', 'dense', 'autodiff' or 'auto', got {jacobian!r}")
-    obs = _as_observations(observations)
+    # A MeshObservation keeps its mesh for fit's routing only: the residual never reads it, and
+    # its static faces would make the problem's programs indescribable to the export cache.
+    obs = tuple(eqx.tree_at(lambda o: o.mesh, o, None) if getattr(o, "mesh", None) is not None
+                else o for o in _as_observations(observations))
     for i, o in enumerate(obs):
         if o.lights is not None:
             bad = [j for j in o.lights if not 0 <= j < len(scene.lights)]

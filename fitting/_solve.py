@@ -26,7 +26,8 @@ import optimistix as optx
 
 import difflight as dl
 
-from . import report
+from . import _mesh_route, report
+from ._errors import FitError
 from ._params import _Cone, _Direction, _Elementwise, _FogRange, select_free
 from ._problem import Problem, make_problem
 
@@ -34,10 +35,6 @@ __all__ = ["fit", "FitResult", "History", "FitError", "IdentifiabilityWarning", 
            "SOLVERS"]
 
 SOLVERS = ("lm", "gn", "dogleg", "bfgs", "adam")
-
-
-class FitError(RuntimeError):
-    """A solve that did not succeed, raised when ``fit(..., throw=True)``."""
 
 
 class IdentifiabilityWarning(UserWarning):
@@ -840,6 +837,14 @@ class FitResult:
             vertices for Gouraud, faces for flat observations) whose visibility (any light)
             changed after each solve; the last is 0 when the shadows settled.
             ``steps``, ``wall_time`` and ``compile_time`` are summed over the solves.
+        structured: ``None``, or, when ``fit`` routed per-vertex / per-texel fields to the
+            structured solver (see :func:`fit`), the full :class:`fitting.MeshMapsResult`
+            (``observed``, ``held``, ``column_norm``, ``determined`` per unit). Then
+            ``solver`` is ``"lm (sparse, mesh maps)"``, ``steps`` its iterations, ``stderr``
+            NaN and ``condition_number`` NaN (not computed: the covariance of thousands of
+            unknowns is a dense inverse), ``warnings`` one line per field with held or
+            undetermined units, and ``history.time`` includes the host work of each
+            iteration (the sparse factorisation).
     """
 
     scene: dl.Scene
@@ -864,6 +869,7 @@ class FitResult:
     leaf_index: tuple[int, ...] = ()
     stalled: str | None = None
     shadow_rounds: tuple[int, ...] = ()
+    structured: Any = None  # fitting.MeshMapsResult | None (see the docstring)
 
     @property
     def success(self) -> bool:
@@ -872,6 +878,8 @@ class FitResult:
 
     @property
     def message(self) -> str:
+        if self.structured is not None and not self.structured.converged:
+            return self.structured.message
         if self.stalled is not None and bool(self.result == optx.RESULTS.successful):
             return f"stalled: {self.stalled}"
         return optx.RESULTS[self.result]
@@ -940,6 +948,75 @@ def _solver_name(solver, obj) -> str:
     return solver if isinstance(solver, str) else type(obj).__name__
 
 
+def _assemble(start: dl.Scene, free: Callable, fitted_scene: dl.Scene, leaves, *, fitted,
+              initial, stderr, constraints, rss: float, m: int, n: int, sigma: float,
+              **rest) -> FitResult:
+    """A :class:`FitResult` from per-leaf lists (in the order of ``leaves``, the
+    :class:`fitting._params.FreeLeaf` s of ``select_free(start, free)``): ``fitted``,
+    ``initial`` and ``stderr`` are given the structure of ``free(start)``; ``loss = rss / 2``,
+    ``rmse = sqrt(rss / m)``. ``rest``: the other fields, as they are."""
+    _, template, _, _ = select_free(start, free)
+    restructure = lambda vals: jtu.tree_map(lambda k: vals[k], template)  # noqa: E731
+    return FitResult(
+        scene=fitted_scene,
+        parameters=restructure(fitted),
+        initial=restructure(initial),
+        stderr=restructure(stderr),
+        names=tuple(leaf.name for leaf in leaves),
+        constraints=tuple(constraints),
+        loss=0.5 * rss,
+        rmse=float(np.sqrt(rss / max(m, 1))),
+        sigma=sigma,
+        n_residuals=m,
+        n_parameters=n,
+        leaf_index=tuple(leaf.index for leaf in leaves),
+        **rest,
+    )
+
+
+def _fit_structured(scene, observations, free, mesh, *, rtol, atol, max_steps, throw,
+                    progress) -> FitResult:
+    """``fit`` by :func:`fitting.fit_mesh_maps` (see ``fitting/_mesh_route.py``)."""
+    from ._problem import _as_observations
+
+    leaves, _, scene_leaves, _ = select_free(scene, free)
+    show = _progress_printer(progress)
+    losses, times = [], []
+    with _CompileClock() as clock:
+        t0 = time.perf_counter()
+
+        def record(iteration, cost):
+            now = time.perf_counter() - t0 - clock.total
+            losses.append(0.5 * float(cost))
+            times.append(now)
+            if show is not None:
+                show(iteration, losses[-1], now, False)
+
+        structured = _mesh_route.solve(scene, mesh, observations, free, rtol=rtol, atol=atol,
+                                       max_steps=max_steps, throw=throw, callback=record)
+        wall = time.perf_counter() - t0 - clock.total
+    if show is not None:
+        show(int(structured.iterations), 0.5 * float(structured.cost), wall, True)
+    msgs = _mesh_route.held_summary(structured)
+    for msg in msgs:
+        _warnings.warn(msg, IdentifiabilityWarning, stacklevel=3)
+    fitted_leaves = jtu.tree_leaves(structured.scene)
+    m = sum(o.count for o in _as_observations(observations))
+    n = sum(int(np.prod(leaf.shape, dtype=int)) for leaf in leaves)
+    rss = float(structured.cost)
+    return _assemble(
+        scene, free, structured.scene, leaves,
+        fitted=[jnp.asarray(fitted_leaves[leaf.index]) for leaf in leaves],
+        initial=[jnp.asarray(scene_leaves[leaf.index]) for leaf in leaves],
+        stderr=[jnp.full(leaf.shape, jnp.nan) for leaf in leaves],
+        constraints=[_mesh_route.constraint_words(leaf.field) for leaf in leaves],
+        rss=rss, m=m, n=n, sigma=float(np.sqrt(rss / (m - n))) if m > n else float("nan"),
+        result=_mesh_route.result_code(structured), steps=int(structured.iterations),
+        wall_time=wall, compile_time=clock.total,
+        history=History(loss=np.asarray(losses), time=np.asarray(times)), warnings=msgs,
+        condition_number=float("nan"), solver=_mesh_route.SOLVER_NAME, structured=structured)
+
+
 def fit(
     scene: dl.Scene,
     observations,
@@ -967,6 +1044,32 @@ def fit(
 
         r_o = sqrt(w_o) * m_o * (shade(scene_o, gbuffer_o, eye_o) - target_o)
 
+    **Per-vertex and per-texel fields** (the structured route, ``fitting/_mesh_route.py``):
+    when every observation is a :class:`fitting.MeshObservation` of one mesh and ``free``
+    selects a per-vertex material array ``(V, c)`` or a :class:`difflight.Texture`, the solve
+    is :func:`fitting.fit_mesh_maps`' (Levenberg-Marquardt on the sparse Jacobian: each pixel
+    reads 3 vertices or 4 texels), not a dense m x n Jacobian with a column per unknown; other
+    free leaves (scalar or RGB materials, light parameters) come along as its globals. The
+    result is a :class:`FitResult` as always, with ``structured`` holding the
+    :class:`fitting.MeshMapsResult` (see there for what differs: NaN ``stderr`` and
+    ``condition_number``, one warning line per field for the units held at their initial
+    values). The arguments map as follows:
+
+    * ``max_steps``: its iterations (at least 1); ``rtol``, ``atol``: its step tolerances
+      (default ``0.1 sqrt(eps)``); ``throw``: as given; ``progress``: per iteration.
+    * ``shadows=mesh``: supported: each round's solve is routed, with the visibility of the
+      round held fixed (pixels, vertices or faces, as ``MeshObservation`` holds it).
+    * ``buckets`` and ``learning_rate`` have no effect there (no optimistix program to reuse;
+      no Adam).
+    * ``solver`` other than ``"lm"``, ``constraints``, ``options`` and
+      ``identifiability_rtol``: refused (``ValueError`` naming the argument): the structured
+      solver bounds the fields by name (kd in [0, 1], shininess >= 1, coefficients and light
+      colours >= 0) and has no other solvers or settings; a silent fall back to the dense
+      path would be a different, far slower solve (51 s against 0.03 s at V = 162).
+    * ``jacobian="dense"`` or ``"autodiff"``: the dense optimistix path, as asked (an explicit
+      choice; the default ``"grouped"`` and ``"auto"`` route). It can only take per-vertex
+      arrays with ``"gouraud"`` observations.
+
     Args:
         scene: the initial guess, a :class:`difflight.Scene` holding the lights of every
             observation (an observation lights its subset ``Observation.lights``).
@@ -992,7 +1095,9 @@ def fit(
             one ``jax.jacfwd``; ``"autodiff"`` lets optimistix differentiate the renderer
             (see :func:`fitting.make_problem`); ``"auto"`` takes ``"dense"`` for small
             problems, where tracing one pass per group costs more than it saves (the
-            ``difflight`` command's choice; ``fitting._problem.AUTO_DENSE_MAX``).
+            ``difflight`` command's choice; ``fitting._problem.AUTO_DENSE_MAX``). With free
+            per-vertex or per-texel fields on meshes, ``"grouped"`` and ``"auto"`` take the
+            structured route (above), ``"dense"`` and ``"autodiff"`` the dense path.
         shadows: the :class:`difflight.Mesh` that casts the shadows (every observation a
             :class:`fitting.MeshObservation` of it): the visibility is computed with
             :func:`difflight.visibility` (at the pixels, vertices or face centroids of each
@@ -1017,6 +1122,14 @@ def fit(
     if not isinstance(max_steps, int) or max_steps < 0:
         raise ValueError(f"max_steps: expected an int >= 0, got {max_steps!r}")
     check_settings(rtol=rtol, atol=atol, learning_rate=learning_rate)
+    if jacobian in ("grouped", "auto"):
+        mesh, fields = _mesh_route.route_mesh(scene, observations, free)
+        if mesh is not None:
+            _mesh_route.check_arguments(fields, solver=solver, constraints=constraints,
+                                        options=options,
+                                        identifiability_rtol=identifiability_rtol)
+            return _fit_structured(scene, observations, free, mesh, rtol=rtol, atol=atol,
+                                   max_steps=max_steps, throw=throw, progress=progress)
     problem = make_problem(scene, observations, free, constraints=constraints,
                            jacobian=jacobian, buckets=buckets)
     u0 = _start_any(problem)
@@ -1043,37 +1156,17 @@ def fit(
             _warnings.warn(f"fit: {stalled}", StalledFitWarning, stacklevel=2)
             if throw:
                 raise FitError(f"fit: the {name} solve stalled after {steps} steps: {stalled}")
-    _, template, _, _ = select_free(scene, free)
     initial = [jnp.asarray(problem.scene_leaves[leaf.index]) for leaf in problem.leaves]
     sizes = [int(np.prod(leaf.shape, dtype=int)) for leaf in problem.leaves]
     splits = np.split(stderr_flat, np.cumsum(sizes)[:-1])
     stderr = [s.reshape(leaf.shape) for s, leaf in zip(splits, problem.leaves, strict=True)]
-    restructure = lambda vals: jtu.tree_map(lambda k: vals[k], template)
     constraint_words = [""] * len(problem.leaves)
     for block in problem.blocks:
         for k in block.members:
             constraint_words[k] = block.describe()
-    m = problem.residual_count
-    return FitResult(
-        scene=fitted_scene,
-        parameters=restructure(fitted),
-        initial=restructure(initial),
-        stderr=restructure(stderr),
-        names=tuple(leaf.name for leaf in problem.leaves),
-        constraints=tuple(constraint_words),
-        result=result,
-        steps=steps,
-        loss=0.5 * rss,
-        rmse=float(np.sqrt(rss / max(m, 1))),
-        sigma=sigma,
-        n_residuals=m,
-        n_parameters=problem.size,
-        wall_time=wall,
-        compile_time=compile_time,
-        history=history,
-        warnings=msgs,
-        condition_number=cond,
-        solver=name,
-        leaf_index=tuple(leaf.index for leaf in problem.leaves),
-        stalled=stalled,
-    )
+    return _assemble(
+        scene, free, fitted_scene, problem.leaves, fitted=fitted, initial=initial,
+        stderr=stderr, constraints=constraint_words, rss=rss, m=problem.residual_count,
+        n=problem.size, sigma=sigma, result=result, steps=steps, wall_time=wall,
+        compile_time=compile_time, history=history, warnings=msgs, condition_number=cond,
+        solver=name, stalled=stalled)
