@@ -16,7 +16,11 @@ an effect on the image), and the count of those with error > 1e-5 (the vertices 
 pixel beside better-seen ones are not determined by the data: see ``MeshMapsResult.
 determined``). The dense fit is scored on the same vertices.
 
-``fitting.fit`` can take per-vertex kd only with ``shading="gouraud"`` (its MeshObservation
+``fit (routed)``: ``fitting.fit(start, obs, free)``, which hands per-vertex fields on meshes to
+``fit_mesh_maps`` (``"direct"``) and returns a ``FitResult``: its overhead over the direct call.
+
+The dense row is ``fitting.fit(..., jacobian="dense")`` (the dense optimistix path, forced).
+It can take per-vertex kd only with ``shading="gouraud"`` (its MeshObservation
 shades a (V,) G-buffer, where a (V, 3) kd is a map of the samples); with "phong" the pixel
 G-buffer cannot take a (V, 3) array, so there is no dense row. Its Jacobian is m x 3V, one JVP
 per unknown: at V = 162 (486 unknowns, m = 7,485) it takes about 35 s; at V = 642 (1,926
@@ -108,8 +112,21 @@ def run(sizes, dense_max: int):
                                  fitted=int(moved.sum()), iterations=int(res.iterations),
                                  converged=bool(res.converged)))
                 print(rows[-1], flush=True)
+            # fitting.fit routes this problem to fit_mesh_maps ("direct"): the cost of the route.
+            call = functools.partial(fitting.fit, start, obs, free=select_kd)
+            with warnings.catch_warnings():  # one summary line for the held vertices
+                warnings.simplefilter("ignore", fitting.IdentifiabilityWarning)
+                res, first = timed(call)
+                res, second = timed(call)
+            err, bad = score(res.scene.material.kd, kd, moved)
+            rows.append(dict(shading=shading, V=V, pixels=px, hit=hit, method="fit (routed)",
+                             first=first, second=second, error=err, over_1e5=bad,
+                             fitted=int(moved.sum()), iterations=int(res.steps),
+                             converged=bool(res.success)))
+            print(rows[-1], flush=True)
             if shading == "gouraud" and V <= dense_max:
-                call = functools.partial(fitting.fit, start, obs, free=select_kd, throw=False)
+                call = functools.partial(fitting.fit, start, obs, free=select_kd, throw=False,
+                                         jacobian="dense")
                 with warnings.catch_warnings():  # one "zero Jacobian column" per unseen kd
                     warnings.simplefilter("ignore")
                     res, first = timed(call)

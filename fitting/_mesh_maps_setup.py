@@ -192,6 +192,17 @@ def layout(free: Callable, scene: dl.Scene, mesh: dl.Mesh
     return tuple(fields), tuple(globals_), n, g
 
 
+def leaf_columns(free: Callable, scene: dl.Scene, mesh: dl.Mesh) -> dict[int, tuple[int, int]]:
+    """Where each free leaf's values sit among the unknowns: scene leaf index ->
+    ``(offset, size)`` (a field's (units, c) values unit-major, a texture's under its texels'
+    leaf; a global's raveled in C order), as :func:`layout` lays them out."""
+    fields, globals_, _, _ = layout(free, scene, mesh)
+    index_of = _material_leaves(jax.tree_util.tree_flatten_with_path(scene)[0])
+    out = {index_of[f.name]: (f.offset, f.size) for f in fields if f.free}
+    out.update({g.index: (g.offset, g.size) for g in globals_})
+    return out
+
+
 # ------------------------------------------------------------------------------------------------
 # the fixed sparse operators
 # ------------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ is half of ``fit_mesh_maps``' ``cost = sum w (I - T)^2`` over the masks.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import optimistix as optx
@@ -24,14 +25,21 @@ import optimistix as optx
 import difflight as dl
 
 from ._mesh_fit import MeshObservation
-from ._mesh_maps import MeshMapsResult, MeshMapsRESULTS, fit_mesh_maps
-from ._mesh_maps_setup import bounds_of, per_unit_fields
+from ._mesh_maps import MeshMapsResult, MeshMapsRESULTS, fit_mesh_maps, mesh_maps_jacobian
+from ._mesh_maps_setup import bounds_of, layout, leaf_columns, per_unit_fields
 from ._problem import _as_observations
 
 __all__ = ["route_mesh", "check_arguments", "solve", "result_code", "constraint_words",
-           "held_summary", "SOLVER_NAME"]
+           "held_summary", "standard_errors", "SOLVER_NAME", "COVARIANCE_MAX"]
 
 SOLVER_NAME = "lm (sparse, mesh maps)"
+
+#: Standard errors (and ``determined``) are computed up to this many fitted (not held)
+#: unknowns: a dense eigendecomposition of the active ``J^T J``, O(n^3); above it they are NaN
+#: (``determined=None``; ``fit_mesh_maps(..., identifiability=True)`` computes it at any size).
+#: Measured on the 2-core AMD EPYC under load 2.5 (``numpy.linalg.eigh``): n = 678 in 0.19 s,
+#: 1,000 in 1.5 s, 2,400 in 10 s, against 0.1-0.2 s for the whole solve at V = 2,562.
+COVARIANCE_MAX = 1000
 
 #: How each ``MeshMapsRESULTS`` reads as an ``optimistix.RESULTS`` code: ``successful`` only
 #: when the solve converged. ``stalled`` (the damping reached its cap with no step accepted)
@@ -108,9 +116,11 @@ def solve(scene, mesh: dl.Mesh, observations, free: Callable, *, rtol, atol, max
           throw: bool, callback: Callable[[int, float], None] | None) -> MeshMapsResult:
     """:func:`fitting.fit_mesh_maps` with ``fit``'s settings: ``rtol`` / ``atol`` are its step
     tolerances (``None``: its default ``0.1 sqrt(eps)``), ``max_steps`` its iterations,
-    ``throw`` as given (``fit``'s default ``False``), the direct (SuperLU) linear solver."""
+    ``throw`` as given (``fit``'s default ``False``), the direct (SuperLU) linear solver;
+    ``determined`` is left to :func:`standard_errors` (one eigendecomposition for both)."""
     return fit_mesh_maps(scene, mesh, observations, free=free, rtol=rtol, atol=atol,
-                         max_steps=max_steps, throw=throw, callback=callback)
+                         max_steps=max_steps, throw=throw, callback=callback,
+                         identifiability=False)  # standard_errors decomposes J^T J once
 
 
 def result_code(structured: MeshMapsResult):
@@ -154,3 +164,81 @@ def held_summary(structured: MeshMapsResult) -> tuple[str, ...]:
                      "in combination with others")
         out.append(line + " (FitResult.structured: observed, held, determined)")
     return tuple(out)
+
+
+class Errors(NamedTuple):
+    """What :func:`standard_errors` returns: ``stderr`` per free leaf (scene leaf index ->
+    array of the leaf's shape), the ``condition_number`` of the column-scaled Jacobian's
+    active columns, ``sigma``, the number of fitted unknowns ``active``, and ``determined``
+    (per free per-unit field, as ``MeshMapsResult.determined``; ``None`` when not computed)."""
+
+    stderr: dict
+    condition_number: float
+    sigma: float
+    active: int
+    determined: dict | None
+
+
+def _fitted_count(structured: MeshMapsResult, leaves) -> int:
+    """Unknowns the solver did not hold: every free scalar less the held units' channels."""
+    count = sum(int(np.prod(leaf.shape, dtype=int)) for leaf in leaves)
+    for name, held in structured.held.items():
+        channels = np.shape(structured.column_norm[name])[-1]
+        count -= int(np.count_nonzero(np.asarray(held))) * channels
+    return count
+
+
+def standard_errors(structured: MeshMapsResult, mesh: dl.Mesh, observations, free: Callable,
+                    *, leaves, m: int) -> Errors:
+    """Gauss-Newton standard errors and identifiability at the fitted scene, from the
+    structured solver's sparse Jacobian (physical units: the solver has no
+    reparameterisation), in one dense eigendecomposition.
+
+    With ``J_a`` the active columns (``diag(J^T J) > eps^2 max``: the unknowns the solver did
+    not hold), column norms ``D`` and ``(J_a D^-1)^T (J_a D^-1) = V Lambda V^T``: null
+    directions are eigenvalues ``<= 10 n_a eps lambda_max`` (``fit_mesh_maps``' rule, here on
+    the column-scaled matrix, so that a light position and a kd are compared in the same
+    units); an unknown is *determined* when ``|P_null e_i| <= 1e-6``; ``sigma^2 = sum r^2 /
+    (m - n_a)`` (held unknowns are not fitted: no degree of freedom); ``Var(x_i) = sigma^2
+    sum_k V_ik^2 / (D_i^2 lambda_k)`` over the other eigenvalues, ``inf`` for unknowns that
+    are held or not determined. The condition number is ``sqrt(lambda_max / lambda_min)``.
+    Above :data:`COVARIANCE_MAX` fitted unknowns nothing is relinearised or decomposed:
+    NaN standard errors and condition number, ``determined=None``.
+    """
+    rss = float(structured.cost)
+    n_fit = _fitted_count(structured, leaves)
+    if n_fit > COVARIANCE_MAX:
+        sigma = float(np.sqrt(rss / (m - n_fit))) if m > n_fit else float("nan")
+        return Errors({leaf.index: np.full(leaf.shape, np.nan) for leaf in leaves},
+                      float("nan"), sigma, n_fit, None)
+    scene = structured.scene
+    r, jac = mesh_maps_jacobian(scene, mesh, observations, free=free)
+    eps = float(np.finfo(r.dtype).eps)
+    r = np.asarray(r, np.float64)
+    jac = jac.tocsc().astype(np.float64)
+    d2 = np.asarray(jac.multiply(jac).sum(axis=0)).ravel()
+    active = d2 > eps**2 * max(float(d2.max(initial=0.0)), np.finfo(np.float64).tiny)
+    n_a = int(active.sum())
+    sigma = float(np.sqrt(float(r @ r) / (m - n_a))) if m > n_a else float("nan")
+    d = np.sqrt(d2[active])
+    ja = jac[:, np.flatnonzero(active)]
+    ev, vec = np.linalg.eigh((ja.T @ ja).toarray() / np.outer(d, d))
+    lam_max = max(float(ev[-1]) if ev.size else 0.0, 0.0)
+    null = ev <= 10 * n_a * eps * lam_max
+    cond = float(np.sqrt(lam_max / ev[0])) if ev.size and ev[0] > 0 else float("inf")
+    determined = np.zeros(jac.shape[1], bool)
+    determined[active] = np.sqrt(np.sum(vec[:, null] ** 2, axis=1)) <= 1e-6
+    var = sigma**2 * np.sum((vec[:, ~null] / d[:, None]) ** 2 / ev[~null], axis=1)
+    flat = np.full(jac.shape[1], np.inf)
+    flat[active] = np.where(determined[active], np.sqrt(var), np.inf)
+    columns = leaf_columns(free, scene, mesh)
+    stderr = {}
+    for leaf in leaves:
+        offset, size = columns[leaf.index]
+        stderr[leaf.index] = flat[offset:offset + size].reshape(leaf.shape)
+    per_field = {}
+    for f in layout(free, scene, mesh)[0]:
+        if f.free:
+            block = determined[f.offset:f.offset + f.size].reshape(f.shape)
+            per_field[f.name] = np.all(block, axis=-1)
+    return Errors(stderr, cond, sigma, n_a, per_field)

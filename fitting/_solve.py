@@ -840,11 +840,15 @@ class FitResult:
         structured: ``None``, or, when ``fit`` routed per-vertex / per-texel fields to the
             structured solver (see :func:`fit`), the full :class:`fitting.MeshMapsResult`
             (``observed``, ``held``, ``column_norm``, ``determined`` per unit). Then
-            ``solver`` is ``"lm (sparse, mesh maps)"``, ``steps`` its iterations, ``stderr``
-            NaN and ``condition_number`` NaN (not computed: the covariance of thousands of
-            unknowns is a dense inverse), ``warnings`` one line per field with held or
-            undetermined units, and ``history.time`` includes the host work of each
-            iteration (the sparse factorisation).
+            ``solver`` is ``"lm (sparse, mesh maps)"``, ``steps`` its iterations;
+            ``stderr``, ``sigma``, ``condition_number`` and ``structured.determined`` come
+            from one eigendecomposition of the column-scaled active ``J^T J`` (held units:
+            ``inf`` stderr and no degree of freedom, ``sigma = sqrt(sum r^2 / (m -
+            n_fitted))``; see ``fitting._mesh_route.standard_errors``), NaN (and
+            ``determined=None``) above 1,000 fitted unknowns;
+            ``warnings`` is one line per field with held or undetermined units, and
+            ``history.time`` includes the host work of each iteration (the sparse
+            factorisation).
     """
 
     scene: dl.Scene
@@ -997,24 +1001,28 @@ def _fit_structured(scene, observations, free, mesh, *, rtol, atol, max_steps, t
         wall = time.perf_counter() - t0 - clock.total
     if show is not None:
         show(int(structured.iterations), 0.5 * float(structured.cost), wall, True)
+    m = sum(o.count for o in _as_observations(observations))
+    n = sum(int(np.prod(leaf.shape, dtype=int)) for leaf in leaves)
+    errors = _mesh_route.standard_errors(structured, mesh, observations, free, leaves=leaves,
+                                         m=m)
+    structured = eqx.tree_at(lambda r: r.determined, structured, errors.determined,
+                             is_leaf=lambda x: x is None)
     msgs = _mesh_route.held_summary(structured)
     for msg in msgs:
         _warnings.warn(msg, IdentifiabilityWarning, stacklevel=3)
     fitted_leaves = jtu.tree_leaves(structured.scene)
-    m = sum(o.count for o in _as_observations(observations))
-    n = sum(int(np.prod(leaf.shape, dtype=int)) for leaf in leaves)
-    rss = float(structured.cost)
     return _assemble(
         scene, free, structured.scene, leaves,
         fitted=[jnp.asarray(fitted_leaves[leaf.index]) for leaf in leaves],
         initial=[jnp.asarray(scene_leaves[leaf.index]) for leaf in leaves],
-        stderr=[jnp.full(leaf.shape, jnp.nan) for leaf in leaves],
+        stderr=[errors.stderr[leaf.index] for leaf in leaves],
         constraints=[_mesh_route.constraint_words(leaf.field) for leaf in leaves],
-        rss=rss, m=m, n=n, sigma=float(np.sqrt(rss / (m - n))) if m > n else float("nan"),
+        rss=float(structured.cost), m=m, n=n, sigma=errors.sigma,
         result=_mesh_route.result_code(structured), steps=int(structured.iterations),
         wall_time=wall, compile_time=clock.total,
         history=History(loss=np.asarray(losses), time=np.asarray(times)), warnings=msgs,
-        condition_number=float("nan"), solver=_mesh_route.SOLVER_NAME, structured=structured)
+        condition_number=errors.condition_number, solver=_mesh_route.SOLVER_NAME,
+        structured=structured)
 
 
 def fit(
@@ -1051,9 +1059,9 @@ def fit(
     reads 3 vertices or 4 texels), not a dense m x n Jacobian with a column per unknown; other
     free leaves (scalar or RGB materials, light parameters) come along as its globals. The
     result is a :class:`FitResult` as always, with ``structured`` holding the
-    :class:`fitting.MeshMapsResult` (see there for what differs: NaN ``stderr`` and
-    ``condition_number``, one warning line per field for the units held at their initial
-    values). The arguments map as follows:
+    :class:`fitting.MeshMapsResult` (see :class:`FitResult` for what differs: ``stderr``
+    from the sparse Jacobian, NaN above 1,000 fitted unknowns; one warning line per field
+    for the units held at their initial values). The arguments map as follows:
 
     * ``max_steps``: its iterations (at least 1); ``rtol``, ``atol``: its step tolerances
       (default ``0.1 sqrt(eps)``); ``throw``: as given; ``progress``: per iteration.

@@ -8,6 +8,7 @@ dense path is not taken is counted on ``make_problem`` (its entry point).
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import jax.numpy as jnp
@@ -92,16 +93,23 @@ def test_per_vertex_kd_is_routed_and_recovered(x64, shading, dense_calls):
     assert result.names == ("material.kd",) and result.n_parameters == 3 * V
     assert result.n_residuals == 3 * int(np.asarray(frags.mask).sum())
     assert result.steps == result.structured.iterations == len(result.history.loss)
-    assert np.all(np.isnan(np.asarray(result.stderr))) and np.isnan(result.condition_number)
+    # Standard errors: inf where the data say nothing (held) or only a combination, finite
+    # where determined (their values against the dense path: the slow test below).
+    stderr = np.asarray(result.stderr)
+    assert np.all(np.isinf(stderr[held])) and np.all(np.isfinite(stderr[det]))
+    assert np.isfinite(result.sigma) and 1 <= result.condition_number < np.inf
     assert result.constraints == ("in [0, 1] (projected bounds)",)
     assert "material.kd[" in result.report()
+    report = result.to_json(scene(jnp.asarray(kd)))
+    json.dumps(report)  # plain JSON types, NaN standard errors as strings
+    assert report["solver"] == "lm (sparse, mesh maps)" and report["success"]
 
 
 def test_loss_and_result_code_of_an_unconverged_route(x64, dense_calls):
     """Stopped after one iteration: not successful, fit's code for max steps, and the loss is
     0.5 sum r^2 of shade_mesh's image at the returned scene (half fit_mesh_maps' cost)."""
     shading = "phong"
-    mesh, frags, cam, _, target, obs = _sphere_problem(shading, subdivisions=1, h=20, w=24)
+    mesh, frags, cam, _, target, obs = _sphere_problem(shading)  # compiled by the test above
     start = scene(jnp.full((mesh.vertex_count, 3), 0.5))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", fitting.IdentifiabilityWarning)
@@ -118,8 +126,10 @@ def test_loss_and_result_code_of_an_unconverged_route(x64, dense_calls):
     np.testing.assert_allclose(result.loss, 0.5 * float(result.structured.cost), rtol=1e-14)
     np.testing.assert_allclose(result.rmse, np.sqrt(2 * want / result.n_residuals), rtol=1e-10)
     seen = []
-    fitting.fit(start, obs, _kd, max_steps=2,
-                progress=lambda step, loss, seconds, done: seen.append((step, done)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", fitting.IdentifiabilityWarning)
+        fitting.fit(start, obs, _kd, max_steps=2,
+                    progress=lambda step, loss, seconds, done: seen.append((step, done)))
     assert seen[-1] == (2, True) and (1, False) in seen
 
 
@@ -128,7 +138,7 @@ def test_loss_and_result_code_of_an_unconverged_route(x64, dense_calls):
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("shading", ["phong", "gouraud"])
+@pytest.mark.parametrize("shading", ["phong", pytest.param("gouraud", marks=pytest.mark.slow)])
 def test_texture_texels_are_routed_and_recovered(x64, shading, dense_calls):
     mesh = grid(n=13 if shading == "gouraud" else 7, uv_extent=0.75)
     cam = dl.PerspectiveCamera(dl.look_at((0.0, 0.0, 0.0), (0.0, 0.0, -3.5)), width=48,
@@ -291,3 +301,12 @@ def test_jacobian_dense_forces_the_dense_path(x64, dense_calls):
     np.testing.assert_allclose(np.asarray(dense.parameters), np.asarray(routed.parameters),
                                atol=1e-7)
     np.testing.assert_allclose(np.asarray(dense.parameters)[~held], kd[~held], atol=1e-5)
+    # Standard errors per unit noise, sqrt(diag (J^T J)^+): the dense path's (optimistix's
+    # Jacobian in unconstrained coordinates, mapped back by the delta method) against the
+    # route's (the sparse Jacobian in kd itself); inf on the same components.
+    a = np.asarray(dense.stderr) / dense.sigma
+    b = np.asarray(routed.stderr) / routed.sigma
+    np.testing.assert_array_equal(np.isinf(a), np.isinf(b))
+    finite = np.isfinite(a)
+    assert finite.sum() >= 3 * 0.9 * (~held).sum()
+    np.testing.assert_allclose(b[finite], a[finite], rtol=1e-4)
