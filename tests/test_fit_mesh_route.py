@@ -286,6 +286,8 @@ def test_shadows_are_recomputed_between_routed_solves(x64, dense_calls):
 
 @pytest.mark.slow
 def test_jacobian_dense_forces_the_dense_path(x64, dense_calls):
+    """jacobian="dense" (and "autodiff") take the dense optimistix path, as asked; on a tiny
+    Gouraud mesh it agrees with the route, standard errors included."""
     mesh, _, _, kd, _, obs = _sphere_problem("gouraud", subdivisions=1, h=16, w=20)
     start = scene(jnp.full((mesh.vertex_count, 3), 0.5))
     with warnings.catch_warnings():
@@ -293,7 +295,9 @@ def test_jacobian_dense_forces_the_dense_path(x64, dense_calls):
         dense = fitting.fit(start, obs, _kd, jacobian="dense")
         assert len(dense_calls) == 1 and dense.structured is None and dense.solver == "lm"
         routed = fitting.fit(start, obs, _kd)
-    assert len(dense_calls) == 1 and routed.structured is not None
+        assert len(dense_calls) == 1 and routed.structured is not None
+        autodiff = fitting.fit(start, obs, _kd, jacobian="autodiff", max_steps=1)
+    assert len(dense_calls) == 2 and autodiff.structured is None and autodiff.solver == "lm"
     assert dense.success and routed.success
     # One warning per unseen component on the dense path, one line on the route.
     held = np.asarray(routed.structured.held["kd"])
