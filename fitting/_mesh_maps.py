@@ -82,9 +82,7 @@ from jaxtyping import Array, Float
 
 import difflight as dl
 
-if TYPE_CHECKING:
-    import scipy.sparse
-
+from ._errors import FitError
 from ._mesh_maps_setup import (
     Field,
     ObsData,
@@ -98,7 +96,9 @@ from ._mesh_maps_setup import (
     reached_channels,
     values_at,
 )
-from ._solve import FitError
+
+if TYPE_CHECKING:
+    import scipy.sparse
 
 __all__ = ["fit_mesh_maps", "MeshMapsResult", "MeshMapsRESULTS", "mesh_maps_jacobian"]
 
@@ -484,6 +484,11 @@ def mesh_maps_jacobian(scene: dl.Scene, mesh: dl.Mesh, observations, *, free: Ca
     return r, j
 
 
+def _report(callback, iteration: int, cost: float) -> None:
+    if callback is not None:
+        callback(iteration, cost)
+
+
 # ------------------------------------------------------------------------------------------------
 # the public entry point
 # ------------------------------------------------------------------------------------------------
@@ -503,6 +508,7 @@ def fit_mesh_maps(
     cg_rtol: float = 1e-8,
     identifiability: bool | None = None,
     throw: bool = True,
+    callback: Callable[[int, float], None] | None = None,
 ) -> MeshMapsResult:
     """Fit per-vertex and per-texel material fields (and optionally a few globals) on a mesh.
 
@@ -532,6 +538,9 @@ def fit_mesh_maps(
             are active.
         throw: raise :class:`fitting.FitError` when the solve did not converge; with
             ``throw=False`` the last accepted iterate comes back with ``converged=False``.
+        callback: called as ``callback(iteration, cost)`` after every iteration (accepted or
+            rejected), with the cost F of the current accepted iterate (``fitting.fit`` records
+            its history and progress with it).
 
     Returns:
         A :class:`MeshMapsResult` (units that no pixel constrains are held and reported).
@@ -591,6 +600,7 @@ def fit_mesh_maps(
                            max_steps=int(cg_max_steps))
         if not bool(jnp.all(jnp.isfinite(dx))):
             result = MeshMapsRESULTS.linear_solve_failed
+            _report(callback, steps, cost)
             break
         cand = jnp.clip(theta + dx, lo_j, hi_j)
         step = cand - theta
@@ -605,6 +615,7 @@ def fit_mesh_maps(
                 if cost_c < cost:
                     theta, r, cost = cand, r_c, cost_c
                     r, vals = _linearize(problem, theta)
+            _report(callback, steps, cost)
             break
         r_c = _residual_jit(problem, cand)
         cost_c = float(jnp.sum(r_c**2))
@@ -620,7 +631,9 @@ def fit_mesh_maps(
             nu *= 2
             if lam > 1e12:
                 result = MeshMapsRESULTS.stalled
+                _report(callback, steps, cost)
                 break
+        _report(callback, steps, cost)
     seconds = time.perf_counter() - start
     converged = result is MeshMapsRESULTS.successful
     if throw and not converged:
