@@ -19,6 +19,8 @@ from jaxtyping import Array, Float
 
 import difflight as dl
 
+from ._params import path_name
+
 __all__ = ["render_images"]
 
 # ------------------------------------------------------------------------------------------------
@@ -109,18 +111,6 @@ def picked_indices(picked, owner: str, not_a_field: str) -> list[int]:
     return out
 
 
-def _path_name(path) -> str:
-    out = []
-    for key in path:
-        if isinstance(key, jax.tree_util.SequenceKey):
-            out.append(f"[{key.idx}]" if out else ("scene", "gbuffer")[key.idx])
-        elif isinstance(key, jax.tree_util.GetAttrKey):
-            out.append("." + key.name)
-        else:
-            out.append(f"[{key!r}]")
-    return "".join(out)
-
-
 def _select(free: Callable, scene: dl.Scene, gbuffer: dl.GBuffer) -> list[int]:
     """Indices (into the flattened (scene, gbuffer)) of the leaves that ``free`` picks."""
     if not callable(free):
@@ -155,7 +145,7 @@ def _layout(indices, scene, gbuffer, images) -> tuple[tuple[_Leaf, ...], int, in
     k = g = 0
     for i in indices:
         path, leaf = with_path[i]
-        name = _path_name(path)
+        name = path_name(path, roots=("scene", "gbuffer"))
         field = path[-1].name if isinstance(path[-1], jax.tree_util.GetAttrKey) else ""
         if not jnp.issubdtype(leaf.dtype, jnp.floating):
             raise TypeError(f"fit_maps: free selects {name}, which is not a float array")

@@ -24,6 +24,7 @@ import difflight as dl
 
 from ._maps_setup import picked_indices, sentinels
 from ._mesh_fit import MeshObservation
+from ._params import path_name
 
 _MATERIAL_FIELDS = ("ka", "kd", "ks", "shininess", "emissive")
 _UNIT = ("kd",)
@@ -81,18 +82,6 @@ class Global(NamedTuple):
     offset: int
     size: int
     field: str  # the attribute name (for the bounds)
-
-
-def _path_name(path) -> str:
-    out = "scene"
-    for key in path:
-        if isinstance(key, jax.tree_util.GetAttrKey):
-            out += "." + key.name
-        elif isinstance(key, jax.tree_util.SequenceKey):
-            out += f"[{key.idx}]"
-        else:
-            out += f"[{key!r}]"
-    return out
 
 
 def picked_leaves(free: Callable, scene: dl.Scene) -> list[int]:
@@ -183,10 +172,10 @@ def layout(free: Callable, scene: dl.Scene, mesh: dl.Mesh
             continue
         path, leaf = with_path[i]
         if not jnp.issubdtype(leaf.dtype, jnp.floating):
-            raise TypeError(f"fit_mesh_maps.free: {_path_name(path)} is not a float array")
+            raise TypeError(f"fit_mesh_maps.free: scene.{path_name(path)} is not a float array")
         attr = [k.name for k in path if isinstance(k, jax.tree_util.GetAttrKey)]
         size = int(np.prod(leaf.shape, dtype=int))
-        globals_.append(Global(i, _path_name(path), tuple(leaf.shape), n + g, size,
+        globals_.append(Global(i, "scene." + path_name(path), tuple(leaf.shape), n + g, size,
                                attr[-1] if attr else ""))
         g += size
     return tuple(fields), tuple(globals_), n, g

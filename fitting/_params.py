@@ -279,15 +279,22 @@ class FreeLeaf:
     shape: tuple[int, ...]
 
 
-def _path_name(path) -> str:
-    return jtu.keystr(tuple(path)).lstrip(".")
+def path_name(path, roots: tuple[str, ...] | None = None) -> str:
+    """A leaf's key path in words, ``"lights[0].position"``. With ``roots`` the path starts in
+    a tuple whose entries are named by them: ``roots=("scene", "gbuffer")`` gives
+    ``"scene.material.kd"`` for ``(SequenceKey(0), GetAttrKey("material"), ...)``."""
+    path = tuple(path)
+    if roots is not None and path and isinstance(path[0], jtu.SequenceKey):
+        return roots[path[0].idx] + jtu.keystr(path[1:])
+    return jtu.keystr(path).lstrip(".")
+
 
 
 def _field_name(path) -> str:
     for key in reversed(path):
         if isinstance(key, jtu.GetAttrKey):
             return key.name
-    return _path_name(path)
+    return path_name(path)
 
 
 def _picked_markers(obj, picked) -> list[_Marker]:
@@ -351,11 +358,11 @@ def select_free(scene, free: Callable) -> tuple[list[FreeLeaf], Any, list, Any]:
     for m in markers:
         path, value = with_path[m.index]
         if m.index in seen:
-            raise ValueError(f"free: selects {_path_name(path)} twice")
+            raise ValueError(f"free: selects {path_name(path)} twice")
         if not (hasattr(value, "dtype") and jnp.issubdtype(value.dtype, jnp.floating)):
-            raise TypeError(f"free: {_path_name(path)} is not a floating-point array")
+            raise TypeError(f"free: {path_name(path)} is not a floating-point array")
         seen[m.index] = len(leaves)
-        leaves.append(FreeLeaf(index=m.index, path=tuple(path), name=_path_name(path),
+        leaves.append(FreeLeaf(index=m.index, path=tuple(path), name=path_name(path),
                                field=_field_name(path), parent=tuple(path[:-1]),
                                shape=tuple(np.shape(value))))
     template = jtu.tree_map(lambda m: seen[m.index], picked,
@@ -672,7 +679,7 @@ def _cone_block(k, leaf, leaves, constraints, scene_leaves, with_index, position
                 & (outer < HALF_PI))
     if not ok:
         raise ValueError(
-            f"{leaf.parent and _path_name(leaf.parent)}: initial spot angles inner_angle="
+            f"{leaf.parent and path_name(leaf.parent)}: initial spot angles inner_angle="
             f"{inner.tolist()}, outer_angle={outer.tolist()} must satisfy 0 < inner < outer < "
             "pi/2 for the 'cone' constraint; start inside or override both with 'none'")
     k_inner, k_outer = (k, k_other) if leaf.field == "inner_angle" else (k_other, k)
