@@ -45,7 +45,8 @@ def _same_to_rounding(a, b):
     program has one more factor per light, and XLA compiles it differently (fusion, fused
     multiply-adds, the vectorised exp/log of the powers): measured up to 9 float64 ulps on the
     spot lights' values, as far from today's image as today's image is from the float64
-    reference (tests/test_shadows.py's case 4: 4.0e-15 against 7.5e-15)."""
+    reference (tests/test_shadows.py's case 4: 4.0e-15 against 7.5e-15). Under XLA's legacy
+    loop emitters the two are equal bit for bit (the test after the next)."""
     a, b = np.asarray(a), np.asarray(b)
     eps = np.finfo(a.dtype).eps
     np.testing.assert_allclose(a, b, rtol=64 * eps, atol=64 * eps)
@@ -85,6 +86,57 @@ def test_visibility_one_is_todays_image_and_zero_removes_the_direct_term():
             _same_to_rounding(dl.shade(s, g, visibility=tuple(zero)), dl.shade(without, g))
             # and the module's light did light the image: V = 0 changed it
             assert np.max(np.abs(np.asarray(dl.shade(s, g, visibility=tuple(zero))) - today)) > 1e-3
+
+
+_BITWISE_SCRIPT = """
+import sys
+sys.path.insert(0, sys.argv[1])
+import numpy as np, jax.numpy as jnp
+import reference as ref
+from conftest import enable_x64, to_dl
+import difflight as dl
+bad = []
+for shape in [(6, 7), (32, 32), (33, 31)]:
+    for x64 in (False, True):
+        with enable_x64(x64):
+            for kw in (dict(point=(), directional=(), spot=(2,)),
+                       dict(point=(2,), directional=(1,), spot=()),
+                       dict(point=(2,), directional=(1,), spot=(2,))):
+                for seed in range(2):
+                    scene, gbuffer = ref.random_case(seed, shape, **kw)
+                    s, g = to_dl(scene, gbuffer)
+                    today = np.asarray(dl.shade(s, g))
+                    for dtype in (bool, g.normal.dtype):
+                        ones = tuple(jnp.ones((lt.count,) + shape, dtype) for lt in s.lights)
+                        got = np.asarray(dl.shade(s, g, visibility=ones))
+                        bad.append(int(np.sum(got != today)))
+print("CASES", len(bad), "DIFFERING", sum(bad))
+"""
+
+
+@pytest.mark.slow
+def test_visibility_one_is_todays_image_bit_for_bit_with_xlas_legacy_emitters():
+    """V = 1 multiplies (or, for a bool V, selects) exactly: the images differ from today's
+    only where XLA compiles the program with the extra input differently. Under XLA CPU's
+    legacy loop emitters (``--xla_cpu_use_fusion_emitters=false``) both programs round alike
+    and the images are equal bit for bit, float32 and float64, bool and float V, point,
+    directional and spot lights (with the default emitters 0-10 % of the values differ by an
+    ulp or so, at the vector loops' tails)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "")
+                                       + " --xla_cpu_use_fusion_emitters=false").strip()}
+    run = subprocess.run([sys.executable, "-c", _BITWISE_SCRIPT, str(Path(__file__).parent)],
+                         env=env, capture_output=True, text=True, timeout=600)
+    if "Unknown flag" in run.stderr and "use_fusion_emitters" in run.stderr:
+        pytest.skip("this XLA has no --xla_cpu_use_fusion_emitters flag")
+    assert run.returncode == 0, run.stderr[-2000:]
+    line = [x for x in run.stdout.splitlines() if x.startswith("CASES")][-1]
+    cases, differing = int(line.split()[1]), int(line.split()[3])
+    assert cases == 72 and differing == 0, line
 
 
 def test_a_module_can_opt_out():
