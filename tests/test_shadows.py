@@ -120,8 +120,8 @@ def test_visibility_one_is_todays_image_bit_for_bit_with_xlas_legacy_emitters():
     only where XLA compiles the program with the extra input differently. Under XLA CPU's
     legacy loop emitters (``--xla_cpu_use_fusion_emitters=false``) both programs round alike
     and the images are equal bit for bit, float32 and float64, bool and float V, point,
-    directional and spot lights (with the default emitters 0-10 % of the values differ by an
-    ulp or so, at the vector loops' tails)."""
+    directional and spot lights (with the default emitters 1,746 of the 150,408 values, about
+    1 %, differ in their last bits)."""
     import os
     import subprocess
     import sys
