@@ -59,7 +59,9 @@ chunked: O(rays x faces), for tiny meshes, checks, and machines without embreex)
 (``RTC_SCENE_FLAG_ROBUST``, embreex's default) is kept: without it rays may slip through the
 shared edge of two triangles (light leaking into a shadow); its occlusion queries measured 1.2-1.7
 times faster without it (side by side, 1M rays, benchmarks/shadows.py's scene at 512 x 512).
-The last mesh's BVH and per-face tables are kept for the next call with the same mesh.
+The last mesh's per-face tables are kept for the next call with the same mesh; its BVH is
+:func:`difflight.rasterize`'s (one per mesh, in the same centred coordinates,
+``_raster.centred_vertices``), built by whichever of the two needs it first.
 
 :func:`check_visibility` validates a user-given visibility (one array per light module) for
 :func:`difflight.shade`.
