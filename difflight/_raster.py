@@ -160,20 +160,15 @@ def remember_bvh(mesh: Mesh, bvh: _Bvh) -> None:
     """Keep ``bvh`` as ``mesh``'s while its vertex array lives (at most ``_CACHED_FACES``
     triangles in all, the oldest forgotten first)."""
     key = id(mesh.vertices)
-    try:
-        ref = weakref.ref(mesh.vertices, lambda _, key=key: _forget(key))
+    try:  # the callback takes no lock: it may run inside a locked block (garbage collection)
+        ref = weakref.ref(mesh.vertices, lambda _, key=key: _SCENES.pop(key, None))
     except TypeError:  # not weak-referenceable: do not cache
         return
     with _SCENES_LOCK:
         _SCENES[key] = (ref, mesh._faces, bvh)
-        while (sum(e[1].array.shape[0] for e in _SCENES.values()) > _CACHED_FACES
+        while (sum(e[1].array.shape[0] for e in list(_SCENES.values())) > _CACHED_FACES
                and len(_SCENES) > 1):
             _SCENES.popitem(last=False)
-
-
-def _forget(key: int) -> None:
-    with _SCENES_LOCK:
-        _SCENES.pop(key, None)
 
 
 def _threads() -> int:
