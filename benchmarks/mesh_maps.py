@@ -91,6 +91,20 @@ def score(kd_fit, kd_true, moved):
     return float(err.max()), int(np.count_nonzero(err > 1e-5))
 
 
+def fit_row(method, call, quiet, *, shading, V, px, hit, kd, moved) -> dict:
+    """Time a ``fitting.fit`` call twice (warnings of class ``quiet`` silenced) and score it."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", quiet)
+        res, first = timed(call)
+        res, second = timed(call)
+    err, bad = score(res.scene.material.kd, kd, moved)
+    row = dict(shading=shading, V=V, pixels=px, hit=hit, method=method, first=first,
+               second=second, error=err, over_1e5=bad, fitted=int(moved.sum()),
+               iterations=int(res.steps), converged=bool(res.success))
+    print(row, flush=True)
+    return row
+
+
 def run(sizes, dense_max: int):
     rows = []
     for shading in ("gouraud", "phong"):
@@ -112,31 +126,15 @@ def run(sizes, dense_max: int):
                                  fitted=int(moved.sum()), iterations=int(res.iterations),
                                  converged=bool(res.converged)))
                 print(rows[-1], flush=True)
+            common = dict(shading=shading, V=V, px=px, hit=hit, kd=kd, moved=moved)
             # fitting.fit routes this problem to fit_mesh_maps ("direct"): the cost of the route.
-            call = functools.partial(fitting.fit, start, obs, free=select_kd)
-            with warnings.catch_warnings():  # one summary line for the held vertices
-                warnings.simplefilter("ignore", fitting.IdentifiabilityWarning)
-                res, first = timed(call)
-                res, second = timed(call)
-            err, bad = score(res.scene.material.kd, kd, moved)
-            rows.append(dict(shading=shading, V=V, pixels=px, hit=hit, method="fit (routed)",
-                             first=first, second=second, error=err, over_1e5=bad,
-                             fitted=int(moved.sum()), iterations=int(res.steps),
-                             converged=bool(res.success)))
-            print(rows[-1], flush=True)
-            if shading == "gouraud" and V <= dense_max:
-                call = functools.partial(fitting.fit, start, obs, free=select_kd, throw=False,
-                                         jacobian="dense")
-                with warnings.catch_warnings():  # one "zero Jacobian column" per unseen kd
-                    warnings.simplefilter("ignore")
-                    res, first = timed(call)
-                    res, second = timed(call)
-                err, bad = score(res.scene.material.kd, kd, moved)
-                rows.append(dict(shading=shading, V=V, pixels=px, hit=hit, method="dense fit",
-                                 first=first, second=second, error=err, over_1e5=bad,
-                                 fitted=int(moved.sum()), iterations=int(res.steps),
-                                 converged=bool(res.success)))
-                print(rows[-1], flush=True)
+            rows.append(fit_row("fit (routed)", functools.partial(
+                fitting.fit, start, obs, free=select_kd), fitting.IdentifiabilityWarning,
+                **common))
+            if shading == "gouraud" and V <= dense_max:  # one "zero Jacobian column" per unseen kd
+                rows.append(fit_row("dense fit", functools.partial(
+                    fitting.fit, start, obs, free=select_kd, throw=False, jacobian="dense"),
+                    Warning, **common))
     return rows
 
 
